@@ -80,49 +80,99 @@ def fit_phong(Y: np.ndarray, W: np.ndarray, dirs: np.ndarray,
 
     ``terms`` (optional): per-texel Phong factors (max(n·l,0), max(r·v,0)), each (M, T), with each texel's
     own normal and directions (``phong_normals = "texel"``); default: the patch's, from ``dirs``.
+    One patch of :func:`fit_phong_batch`.
     """
     Y = np.asarray(Y, dtype=np.float64)
-    Wf = np.asarray(W, dtype=np.float64)
-    M, T, C = Y.shape
-    if terms is None:
-        nl, rv = phong_terms(dirs)
-        nl, rv = np.broadcast_to(nl[:, None], (M, T)), np.broadcast_to(rv[:, None], (M, T))
-    else:
-        nl, rv = (np.asarray(t, np.float64) for t in terms)
-    Yw = Y * Wf[..., None]
-    saa = np.sum(Wf * nl * nl, axis=0)  # (T,)
-    say = np.einsum("mt,mtc->tc", nl, Yw)
-    yy = np.einsum("mtc,mtc->tc", Yw, Y)
-    best: PhongFit | None = None
-    for p in exponents:
-        b = rv ** p
-        sab = np.sum(Wf * nl * b, axis=0)
-        sbb = np.sum(Wf * b * b, axis=0)
-        sby = np.einsum("mt,mtc->tc", b, Yw)
+    M, T, _ = Y.shape
+    nl, rv = _factors(np.asarray(dirs)[None], None if terms is None else (terms[0][None], terms[1][None]), T)
+    kd, ks, p, sse = fit_phong_batch(Y[None].transpose(0, 2, 3, 1), np.asarray(W)[None].transpose(0, 2, 1),
+                                     nl, rv, exponents,
+                                     None if bound_mask is None else np.asarray(bound_mask)[None].transpose(0, 2, 1),
+                                     max_value)
+    return PhongFit(kd[0], ks[0], float(p[0]), float(sse[0]))
+
+
+def _factors(dirs: np.ndarray, terms, T: int) -> tuple[np.ndarray, np.ndarray]:
+    """Phong factors (B, T, M) (texel-major) from per-texel ``terms`` ((B, M, T) each) or, without them,
+    the patch directions ``dirs`` (B, M, 4)."""
+    if terms is not None:
+        return tuple(np.ascontiguousarray(np.asarray(t, np.float64).transpose(0, 2, 1)) for t in terms)
+    nl, rv = phong_terms(dirs)
+    B, M = nl.shape
+    return np.broadcast_to(nl[:, None, :], (B, T, M)), np.broadcast_to(rv[:, None, :], (B, T, M))
+
+
+def fit_phong_batch(Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray, rvt: np.ndarray, exponents=DEFAULT_EXPONENTS,
+                    bound_mask: np.ndarray | None = None, max_value: float = 510.0):
+    """:func:`fit_phong` for B patches at once, in texel-major layout: ``Yt`` (B, T, C, M), ``Wt``
+    (B, T, M) bool, ``nlt``, ``rvt`` (B, T, M) Phong factors, ``bound_mask`` (B, T, M). Returns kd, ks
+    (B, T, C), p (B,) and the total squared error (B,) of each patch.
+
+    Samples are the last axis so that the projections of the observations on the regressors of every
+    exponent are one batched matrix product ((C, M) · (M, 1 + E) per texel).
+    """
+    Yt = np.asarray(Yt, dtype=np.float64)
+    Wb = np.asarray(Wt, dtype=bool)
+    B = Yt.shape[0]
+    # W is 0/1, so with the unobserved entries zeroed in the factors every weighted sum is a plain one:
+    # Σ W·nl·b = Σ nlw·bw, Σ W·b² = Σ bw², Σ W·b·y = Σ bw·y, with bw = (W·rv)^p
+    E = len(exponents)
+    # every regressor in one preallocated (B, T, 1 + E, M) array: temporaries of this size cost more in
+    # page faults than in arithmetic
+    A = np.empty(Wb.shape[:2] + (1 + E, Wb.shape[2]))
+    nlw = np.multiply(nlt, Wb, out=A[:, :, 0])
+    rvw = np.multiply(rvt, Wb)
+    p_prev = None
+    for e, p in enumerate(exponents):
+        if p_prev is not None and p == 2 * p_prev:  # the default exponents double: square the previous
+            np.multiply(A[:, :, e], A[:, :, e], out=A[:, :, e + 1])
+        else:
+            np.power(rvw, p, out=A[:, :, e + 1])
+        p_prev = p
+    Yw = Yt * Wb[:, :, None, :]
+    proj = np.matmul(Yw, A.transpose(0, 1, 3, 2))  # (B, T, C, 1 + E): Σ_m y·nl, Σ_m y·b_e
+    say = proj[..., 0]
+    yy = np.einsum("btcm,btcm->btc", Yw, Yw)
+    saa = np.einsum("btm,btm->bt", nlw, nlw)
+    # largest specular factor each texel was seen at (b = rv^p is monotonic in rv, so its max is rv_max^p)
+    rv_seen = np.max(rvw if bound_mask is None else np.where(np.asarray(bound_mask, bool), rvt, 0.0), axis=2)
+    best_kd = best_ks = None
+    best_p = np.zeros(B)
+    best_sse = np.full(B, np.inf)
+    for e, p in enumerate(exponents):
+        bw = A[:, :, e + 1]
+        sab = np.einsum("btm,btm->bt", nlw, bw)
+        sbb = np.einsum("btm,btm->bt", bw, bw)
+        sby = proj[..., e + 1]
         det = saa * sbb - sab * sab
         # the specular term is only identifiable if some samples lie near the highlight and the two
         # regressors are not collinear; otherwise (or if a coefficient comes out negative) fit one term
         ok = (det > 1e-6 * np.maximum(saa * sbb, 1e-30)) & (sbb > 1e-6 * np.maximum(saa, 1e-30))
-        safe = np.where(ok, det, 1.0)
-        kd = (sbb[:, None] * say - sab[:, None] * sby) / safe[:, None]
-        ks = (saa[:, None] * sby - sab[:, None] * say) / safe[:, None]
-        kd_only = say / np.where(saa > 1e-12, saa, 1.0)[:, None] * (saa > 1e-12)[:, None]
-        ks_only = sby / np.where(sbb > 1e-12, sbb, 1.0)[:, None] * (sbb > 1e-12)[:, None]
-        bm = Wf if bound_mask is None else np.asarray(bound_mask, dtype=np.float64)
-        bmax = np.max(bm * b, axis=0)  # largest specular regressor the texel was seen at
-        ok &= bmax > 0
-        two = ok[:, None] & (kd >= 0) & (ks >= 0) & (ks <= max_value)
-        use_ks_only = ~two & (kd < 0) & ok[:, None] & (ks_only > 0) & (ks_only <= max_value)
+        safe = np.where(ok, det, 1.0)[..., None]
+        kd = (sbb[..., None] * say - sab[..., None] * sby) / safe
+        ks = (saa[..., None] * sby - sab[..., None] * say) / safe
+        kd_only = say / np.where(saa > 1e-12, saa, 1.0)[..., None] * (saa > 1e-12)[..., None]
+        ks_only = sby / np.where(sbb > 1e-12, sbb, 1.0)[..., None] * (sbb > 1e-12)[..., None]
+        ok &= rv_seen ** p > 0
+        two = ok[..., None] & (kd >= 0) & (ks >= 0) & (ks <= max_value)
+        use_ks_only = ~two & (kd < 0) & ok[..., None] & (ks_only > 0) & (ks_only <= max_value)
         kd = np.where(two, kd, np.where(use_ks_only, 0.0, kd_only))
         ks = np.where(two, ks, np.where(use_ks_only, ks_only, 0.0))
         # SSE = yy - 2 kd say - 2 ks sby + kd² saa + 2 kd ks sab + ks² sbb
-        sse = (yy - 2 * kd * say - 2 * ks * sby + kd * kd * saa[:, None]
-               + 2 * kd * ks * sab[:, None] + ks * ks * sbb[:, None])
-        total = float(np.sum(np.maximum(sse, 0.0)))
-        if best is None or total < best.sse - 1e-9 * max(total, 1.0):
-            best = PhongFit(kd, ks, float(p), total)
-    assert best is not None
-    return best
+        sse = (yy - 2 * kd * say - 2 * ks * sby + kd * kd * saa[..., None]
+               + 2 * kd * ks * sab[..., None] + ks * ks * sbb[..., None])
+        total = np.sum(np.maximum(sse, 0.0), axis=(1, 2))
+        # the first exponent wins ties (reruns and other block sizes give the same choice)
+        better = total < best_sse - 1e-9 * np.maximum(total, 1.0)
+        if best_kd is None:
+            best_kd, best_ks = kd, ks
+        else:
+            best_kd = np.where(better[:, None, None], kd, best_kd)
+            best_ks = np.where(better[:, None, None], ks, best_ks)
+        best_p = np.where(better, float(p), best_p)
+        best_sse = np.where(better, total, best_sse)
+    assert best_kd is not None
+    return best_kd, best_ks, best_p, best_sse
 
 
 def clamp_residual(R: np.ndarray, clamp: float | None) -> np.ndarray:
@@ -138,6 +188,9 @@ class PCAResult:
     rel_error: float  # ‖X − X_k‖ / ‖signal‖
 
 
+EXACT_PCA_MAX = 64  # up to this many rows (or columns) the SVD is exact; beyond, randomised (linear in M)
+
+
 def pca_to_tolerance(X: np.ndarray, signal_norm: float, tolerance: float = DEFAULT_TOLERANCE,
                      max_rank: int | None = None, measure: str = "energy") -> PCAResult:
     """Uncentred PCA of the rows of ``X`` (M, D) with the smallest rank meeting the tolerance.
@@ -147,6 +200,13 @@ def pca_to_tolerance(X: np.ndarray, signal_norm: float, tolerance: float = DEFAU
     energy" rule). ``measure="rms"``: ``sqrt(Σ_{i>k} s_i²) ≤ tolerance · signal_norm`` (much stricter: at
     1 % it fits camera noise). Capped at ``max_rank``. Signs are fixed (largest |component| positive) so
     reruns give identical stores. ``rel_error`` is always the RMS ratio ‖X − X_k‖ / signal_norm.
+
+    A full SVD costs O(M²·D) and made extraction and fitting grow faster than the number of images
+    (288 images: 12× the SVD time of 72). Beyond :data:`EXACT_PCA_MAX` rows and columns the leading
+    components come from a randomised range finder with power iterations (Halko, Martinsson & Tropp 2011),
+    O(M·D·l) for l columns, widened until the tolerance is met with room to spare. The error is computed
+    exactly for the basis it returns (‖X − X VᵀV‖² = ‖X‖² − ‖X Vᵀ‖²), so the tolerance holds as stated;
+    at worst the rank is one higher than an exact SVD's. The random test matrix has a fixed seed.
     """
     if measure not in ("energy", "rms"):
         raise ValueError(f"unknown PCA error measure {measure!r}")
@@ -154,21 +214,51 @@ def pca_to_tolerance(X: np.ndarray, signal_norm: float, tolerance: float = DEFAU
     M, D = X.shape
     if M == 0 or not np.any(X):
         return PCAResult(np.zeros((0, D)), np.zeros((M, 0)), 0, 0.0)
-    _, s, vt = np.linalg.svd(X, full_matrices=False)
-    tail = np.sqrt(np.maximum(np.cumsum((s ** 2)[::-1])[::-1], 0.0))  # tail[k] = error keeping k
-    tail = np.append(tail, 0.0)
     sig = max(signal_norm, 1e-12)
     limit = np.sqrt(tolerance) * sig if measure == "energy" else tolerance * sig
-    k = int(np.argmax(tail <= limit))
-    cap = min(M, D) if max_rank is None else min(max_rank, M, D)
-    k = min(k, cap)
+    n = min(M, D)
+    cap = n if max_rank is None else min(max_rank, n)
+    total = float(np.einsum("ij,ij->", X, X))
+    if n <= EXACT_PCA_MAX:
+        _, s, vt = np.linalg.svd(X, full_matrices=False)
+        energy = s ** 2
+    else:
+        vt, energy = _randomised_components(X, total, limit, cap)
+    captured = np.concatenate([[0.0], np.cumsum(energy)])
+    tail = np.sqrt(np.maximum(total - captured, 0.0))  # tail[k] = error keeping k components
+    below = np.flatnonzero(tail <= limit)
+    k = min(int(below[0]) if below.size else len(tail) - 1, cap)
     basis = vt[:k]
     # deterministic signs
     idx = np.argmax(np.abs(basis), axis=1)
     signs = np.sign(basis[np.arange(k), idx])
     basis = basis * np.where(signs == 0, 1.0, signs)[:, None]
     coeffs = X @ basis.T
-    return PCAResult(basis, coeffs, k, float(tail[k] / max(signal_norm, 1e-12)))
+    return PCAResult(basis, coeffs, k, float(tail[k] / sig))
+
+
+def _randomised_components(X: np.ndarray, total: float, limit: float, cap: int, oversample: int = 8,
+                           power_iterations: int = 2, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal leading components (l, D) of ``X`` and the energy ‖X v_i‖² each captures, with l
+    widened until the error bound is met by a rank at least ``oversample`` below l (or l reaches cap)."""
+    M, D = X.shape
+    n = min(M, D)
+    rng = np.random.default_rng(seed)
+    width = min(n, 8 + oversample)
+    while True:
+        Q = X @ rng.standard_normal((D, width))
+        Q, _ = np.linalg.qr(Q)
+        for _ in range(power_iterations):  # sharpen the spectrum's decay: (X Xᵀ)^q X Ω
+            Q, _ = np.linalg.qr(X.T @ Q)
+            Q, _ = np.linalg.qr(X @ Q)
+        _, _, vt = np.linalg.svd(Q.T @ X, full_matrices=False)
+        energy = np.sum((X @ vt.T) ** 2, axis=0)  # exact energy of each component found
+        tail = total - np.cumsum(energy)
+        met = np.flatnonzero(np.sqrt(np.maximum(tail, 0.0)) <= limit)
+        need = int(met[0]) + 1 if met.size else width + 1
+        if need + oversample <= width or width >= n or width >= cap + oversample:
+            return vt, energy
+        width = min(n, 2 * width, cap + oversample)
 
 
 @dataclass
@@ -198,43 +288,75 @@ def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
 
     ``Y`` (M, T, C), ``W`` (M, T) texel observed, ``valid`` (M,) the sample counts for this patch,
     ``dirs`` (M, 4), ``terms`` optional per-texel Phong factors (see :func:`fit_phong`). Unobserved texels
-    of a valid sample are treated as a zero residual (Phong there).
+    of a valid sample are treated as a zero residual (Phong there). One patch of :func:`compress_block`.
     """
-    Y = np.asarray(Y, dtype=np.float64)
-    M, T, C = Y.shape
+    return compress_block(np.asarray(Y)[None], np.asarray(W)[None], np.asarray(valid)[None],
+                          np.asarray(dirs)[None], clamp=clamp, tolerance=tolerance, max_rank=max_rank,
+                          exponents=exponents, measure=measure,
+                          terms=None if terms is None else (terms[0][None], terms[1][None]))[0]
+
+
+def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.ndarray, *,
+                   clamp: float | None = DEFAULT_CLAMP, tolerance: float = DEFAULT_TOLERANCE,
+                   max_rank: int | None = None, exponents=DEFAULT_EXPONENTS,
+                   measure: str = "energy", terms: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> list[PatchCompression]:
+    """:func:`compress_patch` for B patches: ``Y`` (B, M, T, C), ``W`` (B, M, T), ``valid`` (B, M),
+    ``dirs`` (B, M, 4), ``terms`` (B, M, T) each. The Phong fits run on the whole block at once; the PCA
+    per patch. Patches without a valid sample get an empty result (rank 0, zero maps)."""
+    Y = np.asarray(Y)
+    B, M, T, C = Y.shape
     valid = np.asarray(valid, dtype=bool)
-    Wv = np.asarray(W, dtype=bool) & valid[:, None]
-    fit = fit_phong(Y, Wv, dirs, exponents, terms=terms)
-    pred = phong_eval(fit.kd, fit.ks, fit.p, dirs, terms)
-    R0 = np.where(Wv[..., None], Y - pred, 0.0)  # plain least squares, for the "no clamp" figure
+    # texel-major layout (B, T, C, M): samples last, see fit_phong_batch
+    Yt = np.ascontiguousarray(Y.transpose(0, 2, 3, 1), dtype=np.float64)
+    Wt = np.ascontiguousarray((np.asarray(W, dtype=bool) & valid[..., None]).transpose(0, 2, 1))
+    nlt, rvt = _factors(np.asarray(dirs, np.float64), terms, T)
+    kd, ks, p, _ = fit_phong_batch(Yt, Wt, nlt, rvt, exponents)
+
+    def predict(kd, ks, p, nlt, rvt):
+        return nlt[:, :, None, :] * kd[..., None] + (rvt ** p[:, None, None])[:, :, None, :] * ks[..., None]
+
+    mask = Wt[:, :, None, :]
+    pred = predict(kd, ks, p, nlt, rvt)
+    R0 = np.where(mask, Yt - pred, 0.0)  # plain least squares, for the "no clamp" figure
     if clamp is not None:
-        # residuals beyond the clamp are errors, not appearance: refit Phong without them
-        inl = Wv & (np.abs(Y - pred).max(axis=2) <= clamp)
-        if inl.sum() >= 0.5 * Wv.sum():
-            fit = fit_phong(Y, inl, dirs, exponents, bound_mask=Wv, terms=terms)
-            pred = phong_eval(fit.kd, fit.ks, fit.p, dirs, terms)
-    R = np.where(Wv[..., None], Y - pred, 0.0)
+        # residuals beyond the clamp are errors, not appearance: refit Phong without them, where enough
+        # entries remain (at least half of the observed ones)
+        inl = Wt & (np.abs(R0).max(axis=2) <= clamp)
+        refit = inl.sum(axis=(1, 2)) >= 0.5 * Wt.sum(axis=(1, 2))
+        if refit.any():
+            kd2, ks2, p2, _ = fit_phong_batch(Yt[refit], inl[refit], nlt[refit], rvt[refit], exponents,
+                                              bound_mask=Wt[refit])
+            kd[refit], ks[refit], p[refit] = kd2, ks2, p2
+            pred[refit] = predict(kd2, ks2, p2, nlt[refit], rvt[refit])
+    R = np.where(mask, Yt - pred, 0.0)
     Rc = clamp_residual(R, clamp)
-    rows = np.flatnonzero(valid)
-    signal = float(np.sqrt(np.sum(np.where(Wv[..., None], Y, 0.0) ** 2)))
-    Xc = Rc[rows].reshape(len(rows), T * C)
-    pca = pca_to_tolerance(Xc, signal, tolerance, max_rank, measure)
-    pca_nc = pca_to_tolerance(R0[rows].reshape(len(rows), T * C), signal, tolerance, max_rank, measure)
-    Yonly = np.where(Wv[..., None], Y, 0.0)[rows].reshape(len(rows), T * C)
-    pca_only = pca_to_tolerance(Yonly, signal, tolerance, max_rank, measure)
-    coeffs = np.zeros((M, pca.rank))
-    coeffs[rows] = pca.coeffs
-    recon = pred + (coeffs @ pca.basis).reshape(M, T, C)
-    err = np.where(Wv[..., None], Y - recon, 0.0)
-    n_obs = max(int(Wv.sum()) * C, 1)
-    return PatchCompression(
-        kd=fit.kd, ks=fit.ks, p=fit.p, basis=pca.basis.reshape(pca.rank, T, C), coeffs=coeffs,
-        rank=pca.rank, rank_no_clamp=pca_nc.rank, rank_pca_only=pca_only.rank,
-        rel_error=float(np.sqrt(np.sum(err ** 2)) / max(signal, 1e-12)),
-        rms_error=float(np.sqrt(np.sum(err ** 2) / n_obs)),
-        phong_rms=float(np.sqrt(np.sum(R ** 2) / n_obs)),
-        n_clamped=int(np.sum(np.abs(R) > clamp)) if clamp is not None else 0,
-    )
+    Yobs = np.where(mask, Yt, 0.0)
+    out = []
+    for b in range(B):
+        rows = np.flatnonzero(valid[b])
+
+        def samples(a, rows=rows):  # (T, C, M) → rows = samples, columns = t·C + c
+            return a[:, :, rows].reshape(T * C, len(rows)).T
+
+        signal = float(np.sqrt(np.sum(Yobs[b] ** 2)))
+        pca = pca_to_tolerance(samples(Rc[b]), signal, tolerance, max_rank, measure)
+        pca_nc = pca_to_tolerance(samples(R0[b]), signal, tolerance, max_rank, measure)
+        pca_only = pca_to_tolerance(samples(Yobs[b]), signal, tolerance, max_rank, measure)
+        coeffs = np.zeros((M, pca.rank))
+        coeffs[rows] = pca.coeffs
+        recon = pred[b] + (coeffs @ pca.basis).T.reshape(T, C, M)
+        err = np.where(mask[b], Yt[b] - recon, 0.0)
+        n_obs = max(int(Wt[b].sum()) * C, 1)
+        out.append(PatchCompression(
+            kd=kd[b], ks=ks[b], p=float(p[b]), basis=pca.basis.reshape(pca.rank, T, C), coeffs=coeffs,
+            rank=pca.rank, rank_no_clamp=pca_nc.rank, rank_pca_only=pca_only.rank,
+            rel_error=float(np.sqrt(np.sum(err ** 2)) / max(signal, 1e-12)),
+            rms_error=float(np.sqrt(np.sum(err ** 2) / n_obs)),
+            phong_rms=float(np.sqrt(np.sum(R[b] ** 2) / n_obs)),
+            n_clamped=int(np.sum(np.abs(R[b]) > clamp)) if clamp is not None else 0,
+        ))
+    return out
 
 
 def reconstruct(kd, ks, p, dirs, basis, coeffs, mean=None) -> np.ndarray:

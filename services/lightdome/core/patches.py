@@ -51,11 +51,12 @@ def cluster_faces(vertices: np.ndarray, faces: np.ndarray, n_patches: int, *, no
     # farthest-point seeding: even, deterministic coverage (k-means++ would need a global RNG)
     first = int(rng.integers(len(feats)))
     seeds = [first]
-    d = np.linalg.norm(feats - feats[first], axis=1)
+    d = np.einsum("ij,ij->i", feats - feats[first], feats - feats[first])  # squared: same argmax, no sqrt
     for _ in range(1, k):
         nxt = int(np.argmax(d))
         seeds.append(nxt)
-        d = np.minimum(d, np.linalg.norm(feats - feats[nxt], axis=1))
+        diff = feats - feats[nxt]
+        np.minimum(d, np.einsum("ij,ij->i", diff, diff), out=d)
     centroids = feats[seeds].copy()
     tree_labels = None
     for _ in range(iterations):

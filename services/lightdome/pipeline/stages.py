@@ -213,14 +213,11 @@ def silhouette_mask(image: np.ndarray, plate: np.ndarray, threshold: float, kern
     """Background subtraction: max-channel difference, open/close, largest connected component, holes filled."""
     import cv2
 
-    diff = np.abs(image.astype(np.int16) - plate.astype(np.int16)).max(axis=2).astype(np.uint8)
-    diff = cv2.GaussianBlur(diff, (3, 3), 0)
-    m = diff > threshold
+    m = cv2.GaussianBlur(_max_channel_absdiff(image, plate), (3, 3), 0) > threshold
     # The plate shows the platform at rest; where it moved away the backdrop appears and differs from the
     # plate too (a "ghost"). Such pixels look like the backdrop: compare with the plate's backdrop alone.
     backdrop = backdrop_of(plate, threshold) if backdrop is None else backdrop
-    d2 = np.abs(image.astype(np.int16) - backdrop.astype(np.int16)).max(axis=2).astype(np.uint8)
-    m &= cv2.GaussianBlur(d2, (3, 3), 0) > threshold
+    m &= cv2.GaussianBlur(_max_channel_absdiff(image, backdrop), (3, 3), 0) > threshold
     m = m.astype(np.uint8)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel_px, kernel_px))
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
@@ -236,6 +233,19 @@ def silhouette_mask(image: np.ndarray, plate: np.ndarray, threshold: float, kern
     ffmask = np.zeros((h + 4, w + 4), np.uint8)
     cv2.floodFill(flood, ffmask, (0, 0), 2)
     return (flood[1:-1, 1:-1] != 2)
+
+
+def _max_channel_absdiff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """max over channels of |a − b| for uint8 images (H, W, C), as uint8 (OpenCV: ~20× numpy's int16 path)."""
+    import cv2
+
+    d = cv2.absdiff(np.ascontiguousarray(a, np.uint8), np.ascontiguousarray(b, np.uint8))
+    if d.ndim == 2:
+        return d
+    out = d[:, :, 0].copy()
+    for c in range(1, d.shape[2]):
+        out = cv2.max(out, np.ascontiguousarray(d[:, :, c]))
+    return out
 
 
 def backdrop_of(plate: np.ndarray, threshold: float) -> np.ndarray:
@@ -305,6 +315,8 @@ def silhouettes(spec: dict, progress: Progress = _noop) -> dict:
     if truth is not None and truth.shape[1:] == masks.shape[1:]:
         figures["silhouette_iou"] = float(np.mean([iou(masks[i], t) for i, t in zip(frames, truth, strict=True)]))
         figures["silhouette_iou_frames"] = frames.tolist()
+        # kept for the carve stage's score of the refined masks (rendering the truth is not free)
+        store.write_array("truth/silhouette_masks", truth, chunks=(1, cam.height, cam.width))
     progress("silhouettes", 1.0, "masks stored")
     return record(store, "silhouettes", t0, figures)
 
@@ -369,7 +381,8 @@ def carve(spec: dict, progress: Progress = _noop) -> dict:
     sil = store.attrs.get("stages", {}).get("silhouettes", {})
     if "silhouette_iou_frames" in sil:
         frames = np.asarray(sil["silhouette_iou_frames"])
-        truth = true_masks_for(spec["capture"], cap, frames)
+        truth = (np.asarray(store.group["truth/silhouette_masks"][...]) if "truth/silhouette_masks" in store.group
+                 else true_masks_for(spec["capture"], cap, frames))
         if truth is not None:
             store.merge_attr("stages", {"silhouettes": {
                 **sil, "silhouette_iou_raw": sil["silhouette_iou"],
@@ -427,22 +440,28 @@ def render_masks(vertices, faces, cam: PinholeCamera, poses: np.ndarray, step: i
     return out
 
 
-def render_masks_moved(scene, T: np.ndarray, cam: PinholeCamera, poses: np.ndarray, step: int = 1) -> np.ndarray:
+def render_masks_moved(scene, T: np.ndarray, cam: PinholeCamera, poses: np.ndarray, step: int = 1,
+                       rays: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Like :func:`render_masks` for the mesh moved by T (scene built once in the mesh's own frame):
-    the rays are moved by T⁻¹ instead of the mesh by T."""
+    the rays are moved by T⁻¹ instead of the mesh by T. ``rays``: ``cam.pixel_rays()`` already subsampled
+    by ``step`` (the alignment scores hundreds of poses with the same camera)."""
     import open3d as o3d
 
-    origin, dirs = cam.pixel_rays()
-    dirs = dirs[::step, ::step]
+    if rays is None:
+        origin, dirs = cam.pixel_rays()
+        dirs = dirs[::step, ::step]
+    else:
+        origin, dirs = rays
     h, w = dirs.shape[:2]
+    flat = dirs.reshape(-1, 3)
     Ti = np.linalg.inv(T)
     out = np.zeros((len(poses), h, w), bool)
+    buf = np.empty((len(flat), 6), np.float32)
     for i, pose in enumerate(poses):
         R = object_rotation(*pose[:3])
-        d = dirs.reshape(-1, 3) @ R @ Ti[:3, :3].T
-        o = Ti[:3, :3] @ (R.T @ origin) + Ti[:3, 3]
-        rays = np.hstack([np.broadcast_to(o, d.shape), d]).astype(np.float32)
-        out[i] = np.isfinite(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()).reshape(h, w)
+        buf[:, 3:] = flat @ (R @ Ti[:3, :3].T)
+        buf[:, :3] = Ti[:3, :3] @ (R.T @ origin) + Ti[:3, 3]
+        out[i] = np.isfinite(scene.cast_rays(o3d.core.Tensor(buf))["t_hit"].numpy()).reshape(h, w)
     return out
 
 
@@ -486,11 +505,19 @@ def register_scan(scan_mesh, hull_v, hull_f, voxel: float, seed: int = 0):
         reg.RANSACConvergenceCriteria(100000, 0.999))
     starts = [np.asarray(ransac.transformation)] + _principal_axis_starts(np.asarray(src.points),
                                                                            np.asarray(dst.points))
-    out = []
     sp, dp, dn = np.asarray(src.points), np.asarray(dst.points), np.asarray(dst.normals)
-    for T0 in starts:
-        T = T0
-        for scale, kk in ((4.0, 2.0), (2.0, 1.0), (1.0, 0.5)):
+    # coarse ICP from every start, then the finer scales only for the distinct poses they reach (most of
+    # the 25 starts converge to a handful of poses: refining each copy again was most of the stage's time)
+    coarse = [icp_point_to_plane(sp, dp, dn, T0, voxel * 4.0, voxel * 4.0)[0] for T0 in starts]
+    out = []
+    reached: list[np.ndarray] = []
+    for T in coarse:
+        if any(_rotation_angle(T[:3, :3] @ U[:3, :3].T) < 0.5 and np.linalg.norm(T[:3, 3] - U[:3, 3]) < 0.5 * voxel
+               for U in reached):
+            continue
+        reached.append(T)
+        fitness = rmse = 0.0
+        for scale, kk in ((2.0, 1.0), (1.0, 0.5)):
             T, fitness, rmse = icp_point_to_plane(sp, dp, dn, T, voxel * scale, voxel * kk * 2)
         out.append((T, fitness, rmse))
     return out
@@ -604,9 +631,11 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
     target = masks[sub][:, ::step, ::step]
 
     scan_scene = _raycast_scene(sv, sf)
+    origin, dirs = cam.pixel_rays()
+    rays = (origin, np.ascontiguousarray(dirs[::step, ::step]))
 
     def score(Tm):
-        rm = render_masks_moved(scan_scene, Tm, cam, poses[sub], step)
+        rm = render_masks_moved(scan_scene, Tm, cam, poses[sub], step, rays)
         return float(np.mean([iou(rm[i], target[i]) for i in range(len(sub))]))
 
     # the silhouettes choose among the ICP results: the best few distinct ones are refined on the
@@ -636,7 +665,7 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
             best = (iou_r, Tr, fit_, rmse_)
     refined_iou, T, fitness, rmse = best
     # full-capture reprojection IoU
-    allm = render_masks_moved(scan_scene, T, cam, poses, step)
+    allm = render_masks_moved(scan_scene, T, cam, poses, step, rays)
     full = masks[:, ::step, ::step]
     reproj_iou = float(np.mean([iou(allm[i], full[i]) for i in range(len(poses))]))
     figures = {"icp_fitness": fitness, "icp_rmse_mm": rmse, "reprojection_iou": reproj_iou,
@@ -771,16 +800,18 @@ def alignment_errors(T: np.ndarray, T_true: np.ndarray, sv: np.ndarray, true_v: 
     return out
 
 
-def _transported_angle(fq: np.ndarray, fp: np.ndarray) -> float:
-    """Angle (deg) between patch p's t and neighbour q's t carried over by the rotation taking n_q to n_p."""
-    nq, np_ = fq[2], fp[2]
+def _transported_angles(fq: np.ndarray, fp: np.ndarray) -> np.ndarray:
+    """Angles (deg) between each patch p's t and its neighbour q's t carried over by the rotation taking
+    n_q to n_p; ``fq``, ``fp`` (N, 3, 3) frames with rows t, b, n."""
+    nq, np_, tq = fq[:, 2], fp[:, 2], fq[:, 0]
     axis = np.cross(nq, np_)
-    s, c = np.linalg.norm(axis), float(np.clip(nq @ np_, -1, 1))
-    tq = fq[0]
-    if s > 1e-9:
-        k = axis / s
-        tq = tq * c + np.cross(k, tq) * s + k * (k @ tq) * (1 - c)  # Rodrigues
-    return float(np.degrees(np.arccos(np.clip(tq @ fp[0], -1, 1))))
+    s = np.linalg.norm(axis, axis=1)
+    c = np.clip(np.sum(nq * np_, axis=1), -1, 1)
+    k = axis / np.where(s > 1e-9, s, 1.0)[:, None]
+    rot = (tq * c[:, None] + np.cross(k, tq) * s[:, None]
+           + k * np.sum(k * tq, axis=1)[:, None] * (1 - c)[:, None])  # Rodrigues
+    tq = np.where((s > 1e-9)[:, None], rot, tq)
+    return np.degrees(np.arccos(np.clip(np.sum(tq * fp[:, 0], axis=1), -1, 1)))
 
 
 # ---- 4. patches ----------------------------------------------------------------------------------------
@@ -840,16 +871,20 @@ def make_patches(spec: dict, progress: Progress = _noop) -> dict:
         nbarr[p, :len(x)] = x
     store.write_array("patches/neighbours", nbarr)
     # consistency of tangent frames across neighbours (mean angle between t of adjacent patches)
-    angs = [_transported_angle(lay["frame"][q], lay["frame"][p]) for p, x in enumerate(nb) for q in x]
+    pairs = np.array([(p, q) for p, x in enumerate(nb) for q in x], np.int64).reshape(-1, 2)
+    angs = _transported_angles(lay["frame"][pairs[:, 1]], lay["frame"][pairs[:, 0]])
     texel_mm = float(np.median(lay["side"]) / S)
     progress("patches", 1.0, f"{P} patches of {S}×{S}")
     return record(store, "patches", t0, {"n_patches": P, "requested": n_req, "texel_mm": texel_mm,
-                                         "neighbour_t_angle_deg_median": float(np.median(angs)) if angs else 0.0})
+                                         "neighbour_t_angle_deg_median": float(np.median(angs)) if len(angs) else 0.0})
 
 
 # ---- 5+6. one block: extraction, fit and compression ------------------------------------------------------
+FIT_BATCH_ELEMENTS = 250_000  # observations (samples × texels × channels) fitted together
 def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Bilinear samples (N,3) of ``image`` (H,W,3) at pixel coordinates uv (N,2) (centres at integers)."""
+    """Bilinear samples (N,3) of ``image`` (H,W,3) at pixel coordinates uv (N,2) (centres at integers).
+
+    Only the four neighbours of each sample are converted to float (not the whole frame)."""
     H, W = image.shape[:2]
     u = np.clip(uv[:, 0], 0, W - 1.000001)
     v = np.clip(uv[:, 1], 0, H - 1.000001)
@@ -857,9 +892,17 @@ def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     v0 = np.floor(v).astype(np.int64)
     du = (u - u0)[:, None]
     dv = (v - v0)[:, None]
-    im = image.astype(np.float64)
-    return ((1 - du) * (1 - dv) * im[v0, u0] + du * (1 - dv) * im[v0, u0 + 1]
-            + (1 - du) * dv * im[v0 + 1, u0] + du * dv * im[v0 + 1, u0 + 1])
+    flat = image.reshape(H * W, -1)
+    i00 = v0 * W + u0
+    return ((1 - du) * (1 - dv) * flat[i00] + du * (1 - dv) * flat[i00 + 1]
+            + (1 - du) * dv * flat[i00 + W] + du * dv * flat[i00 + W + 1])
+
+
+def _frames(cap: CaptureStore, batch: int = 12):
+    """The capture's images in order, read a few at a time (zarr decodes a batch's chunks concurrently)."""
+    arr = cap.group["images"]
+    for a in range(0, cap.n_frames, batch):
+        yield from np.asarray(arr[a:min(a + batch, cap.n_frames)])
 
 
 def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, params: dict):
@@ -896,7 +939,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     spacing = max(float(np.median(np.linalg.norm(np.diff(pos, axis=1), axis=2))), 0.05)
     eps = 0.02 * spacing  # shadow-ray start off the surface
     occl_tol = 2.0 * spacing  # a camera ray may hit a neighbouring facet of a noisy scan this much earlier
-    for m in range(M):
+    for m, image in enumerate(_frames(cap)):
         R = object_rotation(*poses[m, :3])
         c_o = R.T @ cam.position
         L_o = R.T @ lamp_position(poses[m, 3], lamp_d)
@@ -933,7 +976,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
             sh = scene.cast_rays(o3d.core.Tensor(srays))["t_hit"].numpy()
             shadowed[lit_c] = np.isfinite(sh)
             ok[lit_c[~shadowed[lit_c]]] = True
-            col[ok] = bilinear(cap.image(m), uv[ok])
+            col[ok] = bilinear(image, uv[ok])
         saturated = ok & (col.max(axis=1) >= params["saturation"])
         ok &= ~saturated
         # radiometry (attrs["radiometry"]): unit irradiance at the texel and nominal exposure — divide out
@@ -982,26 +1025,32 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
          ("rank_no_clamp", "rank_pca_only", "rms_error", "rel_error", "phong_rms", "n_clamped",
           "n_valid_samples")}
     exps = params["exponents"]
-    for i in range(Pb):
-        q["n_valid_samples"][i] = valid[i].sum()
-        if valid[i].sum() == 0:
+    q["n_valid_samples"][:] = valid.sum(1)
+    # the Phong fits run on sub-blocks of patches at once (fewer, larger numpy calls) with a float64
+    # working set that is the same for any number of images
+    sub = max(1, FIT_BATCH_ELEMENTS // max(M * T * C, 1))
+    for a in range(0, Pb, sub):
+        idx = np.arange(a, min(a + sub, Pb))
+        idx = idx[valid[idx].any(1)]
+        if idx.size == 0:
             continue
-        pc = btfmath.compress_patch(Y[i], W[i], valid[i], dirs[i], clamp=params["clamp"],
-                                    tolerance=params["pca_tolerance"], max_rank=K, exponents=exps,
-                                    measure=params.get("pca_error", "energy"),
-                                    terms=(tnl[i], trv[i]) if texel_phong else None)
-        out["phong/kd"][i] = pc.kd.reshape(S, S, C)
-        out["phong/ks"][i] = pc.ks.reshape(S, S, C)
-        out["phong/p"][i] = pc.p
-        out["pca/rank"][i] = pc.rank
-        out["pca/basis"][i, :pc.rank] = pc.basis.reshape(pc.rank, S, S, C).astype(np.float16)
-        if pc.rank:
-            # coefficients against the float16 basis the store keeps, so readers reconstruct exactly this
-            b16 = out["pca/basis"][i, :pc.rank].astype(np.float64).reshape(pc.rank, -1)
-            target = pc.coeffs @ pc.basis.reshape(pc.rank, -1)
-            out["pca/coeffs"][i, :, :pc.rank] = target @ b16.T @ np.linalg.inv(b16 @ b16.T)
-        for name in ("rank_no_clamp", "rank_pca_only", "rms_error", "rel_error", "phong_rms", "n_clamped"):
-            q[name][i] = getattr(pc, name)
+        pcs = btfmath.compress_block(Y[idx], W[idx], valid[idx], dirs[idx], clamp=params["clamp"],
+                                     tolerance=params["pca_tolerance"], max_rank=K, exponents=exps,
+                                     measure=params.get("pca_error", "energy"),
+                                     terms=(tnl[idx], trv[idx]) if texel_phong else None)
+        for i, pc in zip(idx, pcs, strict=True):
+            out["phong/kd"][i] = pc.kd.reshape(S, S, C)
+            out["phong/ks"][i] = pc.ks.reshape(S, S, C)
+            out["phong/p"][i] = pc.p
+            out["pca/rank"][i] = pc.rank
+            out["pca/basis"][i, :pc.rank] = pc.basis.reshape(pc.rank, S, S, C).astype(np.float16)
+            if pc.rank:
+                # coefficients against the float16 basis the store keeps, so readers reconstruct exactly this
+                b16 = out["pca/basis"][i, :pc.rank].astype(np.float64).reshape(pc.rank, -1)
+                target = pc.coeffs @ pc.basis.reshape(pc.rank, -1)
+                out["pca/coeffs"][i, :, :pc.rank] = target @ b16.T @ np.linalg.inv(b16 @ b16.T)
+            for name in ("rank_no_clamp", "rank_pca_only", "rms_error", "rel_error", "phong_rms", "n_clamped"):
+                q[name][i] = getattr(pc, name)
     from lightdome.stores.btf import QUALITY_ARRAYS
 
     for name, dtype in QUALITY_ARRAYS.items():
