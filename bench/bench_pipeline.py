@@ -71,11 +71,14 @@ def run_on_workers(spec: dict, n: int) -> dict:
         time.sleep(6)  # let the workers import and connect (not counted in the job's stage timings)
         s = PipelineSettings(redis_url=redis_url, prefix=prefix)
         board = open_board(s.board_url, prefix)
+        t0 = time.perf_counter()
         job = submit(make_celery(s), board, spec)
         while board.get(job)["state"] not in ("succeeded", "failed", "cancelled"):
-            time.sleep(0.2)
+            time.sleep(0.05)
+        job_wall = time.perf_counter() - t0
         if board.get(job)["state"] != "succeeded":
             raise SystemExit(f"job failed: {board.get(job)['error']}")
+        print(f"job wall {job_wall:.1f} s (submit to succeeded, {n} workers already running)")
         return BTFStore.open(spec["out"]).quality
     finally:
         for p in procs:
@@ -131,7 +134,7 @@ def main() -> None:
     for k in PAPER:
         print(f"{k:10s} {PAPER[k]:7.2f} {ipp[k]:7.2f}")
     print("timings_s", json.dumps(rep["timings_s"]))
-    print(f"total wall {total:.1f} s; compression ratio {rep['compression_ratio']:.2f}; rms {rep['rms_error']:.2f}")
+    print(f"total wall {total:.1f} s (incl. worker start-up); compression ratio {rep['compression_ratio']:.2f}; rms {rep['rms_error']:.2f}")
     print("alignment", json.dumps(rep["alignment"]), "silhouette_iou", rep["silhouette_iou"], "hull_iou",
           rep["hull_iou"])
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")

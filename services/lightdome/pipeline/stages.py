@@ -294,14 +294,14 @@ def silhouettes(spec: dict, progress: Progress = _noop) -> dict:
     N = cap.n_frames
     cam = camera_of(cap)
     masks = np.zeros((N, cam.height, cam.width), bool)
-    backdrops: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for i in range(N):
-        plate = cap.background_for(poses[i, 3])
-        key = hash(plate.tobytes())
-        if key not in backdrops:
-            backdrops[key] = (plate, backdrop_of(plate, params["silhouette_threshold"]))
-        masks[i] = silhouette_mask(cap.image(i), plate, params["silhouette_threshold"], params["morphology_px"],
-                                   backdrops[key][1])
+    plates: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # by λ: the plate and its backdrop, read once
+    for i, image in enumerate(_frames(cap)):
+        lam = float(poses[i, 3])
+        if lam not in plates:
+            plate = cap.background_for(lam)
+            plates[lam] = (plate, backdrop_of(plate, params["silhouette_threshold"]))
+        plate, backdrop = plates[lam]
+        masks[i] = silhouette_mask(image, plate, params["silhouette_threshold"], params["morphology_px"], backdrop)
         if i % 8 == 7:
             progress("silhouettes", (i + 1) / N, f"frame {i + 1}/{N}")
     store.write_array("silhouettes/masks", masks, chunks=(1, cam.height, cam.width))
@@ -478,8 +478,10 @@ def _pose_matrix(x: np.ndarray) -> np.ndarray:
     return T
 
 
-def register_scan(scan_mesh, hull_v, hull_f, voxel: float, seed: int = 0):
-    """FPFH + RANSAC global registration, then robust (Tukey) point-to-plane ICP. Returns (T, fitness, rmse)."""
+def register_scan(scan_mesh, hull_v, hull_f, voxel: float, seed: int = 0, score=None, keep: int = 6):
+    """FPFH + RANSAC global registration and 24 principal-axis starts, each through a coarse robust (Tukey)
+    point-to-plane ICP; the ``keep`` best distinct coarse poses (by ``score(T)``, higher is better; by ICP
+    fitness without it) go through the finer ICP scales. Returns [(T, fitness, rmse)]."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -506,16 +508,20 @@ def register_scan(scan_mesh, hull_v, hull_f, voxel: float, seed: int = 0):
     starts = [np.asarray(ransac.transformation)] + _principal_axis_starts(np.asarray(src.points),
                                                                            np.asarray(dst.points))
     sp, dp, dn = np.asarray(src.points), np.asarray(dst.points), np.asarray(dst.normals)
-    # coarse ICP from every start, then the finer scales only for the distinct poses they reach (most of
-    # the 25 starts converge to a handful of poses: refining each copy again was most of the stage's time)
-    coarse = [icp_point_to_plane(sp, dp, dn, T0, voxel * 4.0, voxel * 4.0)[0] for T0 in starts]
+    # Coarse ICP from every start on a quarter of the scan's points; only the best few distinct poses it
+    # reaches are worth the finer scales (refining all 25 was most of the stage's time).
+    coarse = [icp_point_to_plane(sp[::4], dp, dn, T0, voxel * 4.0, voxel * 4.0) for T0 in starts]
+    ranked = sorted(range(len(coarse)), key=lambda i: (-(score(coarse[i][0]) if score else coarse[i][1]), i))
+    chosen: list[np.ndarray] = []
+    for i in ranked:
+        T = coarse[i][0]
+        if all(_rotation_angle(T[:3, :3] @ U[:3, :3].T) > 2.0 or np.linalg.norm(T[:3, 3] - U[:3, 3]) > voxel
+               for U in chosen):
+            chosen.append(T)
+        if len(chosen) == keep:
+            break
     out = []
-    reached: list[np.ndarray] = []
-    for T in coarse:
-        if any(_rotation_angle(T[:3, :3] @ U[:3, :3].T) < 0.5 and np.linalg.norm(T[:3, 3] - U[:3, 3]) < 0.5 * voxel
-               for U in reached):
-            continue
-        reached.append(T)
+    for T in chosen:
         fitness = rmse = 0.0
         for scale, kk in ((2.0, 1.0), (1.0, 0.5)):
             T, fitness, rmse = icp_point_to_plane(sp, dp, dn, T, voxel * scale, voxel * kk * 2)
@@ -540,7 +546,7 @@ def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray
     fitness, rmse = 0.0, 0.0
     for _ in range(iterations):
         p = src @ T[:3, :3].T + T[:3, 3]
-        d, idx = tree.query(p, distance_upper_bound=max_dist)
+        d, idx = tree.query(p, distance_upper_bound=max_dist, workers=-1)  # same result on any thread count
         ok = np.isfinite(d)
         if ok.sum() < 6:
             break
@@ -623,8 +629,6 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
     masks = np.asarray(store.group["silhouettes/masks"][...])
     extent = float(np.linalg.norm(hv.max(0) - hv.min(0)))
     voxel = extent / 40.0
-    progress("align", 0.1, "global registration")
-    candidates = register_scan(scan, hv, hf, voxel, params["seed"])
     # silhouette subset for scoring/refinement: spread over the capture, half resolution
     sub = np.linspace(0, len(poses) - 1, min(8, len(poses))).round().astype(int)
     step = max(1, int(round(cam.width / 160)))  # score silhouettes at about 160 px wide: fast, precise enough
@@ -637,6 +641,9 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
     def score(Tm):
         rm = render_masks_moved(scan_scene, Tm, cam, poses[sub], step, rays)
         return float(np.mean([iou(rm[i], target[i]) for i in range(len(sub))]))
+
+    progress("align", 0.1, "global registration")
+    candidates = register_scan(scan, hv, hf, voxel, params["seed"], score=score)
 
     # the silhouettes choose among the ICP results: the best few distinct ones are refined on the
     # silhouettes (ICP against a visual hull is biased), and the best refined one wins (ties: earlier)
