@@ -129,3 +129,58 @@ def test_fill_from_neighbours_projects_neighbour_textures():
     # idempotent: filling again from the same valid samples gives the same coefficients
     out2, _ = btf.fill_from_neighbours(valid, [np.array([1]), np.array([0])], [basis, basis], out)
     np.testing.assert_allclose(out2, out)
+
+
+def _low_rank(M, D, rank, noise, rng):
+    U = rng.normal(size=(M, rank)) * np.geomspace(100, 5, rank)
+    return U @ np.linalg.qr(rng.normal(size=(D, rank)))[0].T + rng.normal(0, noise, (M, D))
+
+
+def test_randomised_pca_meets_the_tolerance_with_the_exact_rank():
+    # beyond EXACT_PCA_MAX samples the components come from a randomised range finder: the tolerance
+    # still holds exactly for the basis returned, the rank is the exact SVD's (or at most one more), and
+    # reruns give the same basis
+    rng = np.random.default_rng(5)
+    X = _low_rank(288, 588, 6, 0.5, rng)
+    signal = float(np.linalg.norm(X))
+    s = np.linalg.svd(X, compute_uv=False)
+    tail = np.sqrt(np.append(np.cumsum((s ** 2)[::-1])[::-1], 0.0))
+    for tol in (0.01, 0.001, 1e-4):
+        exact_rank = int(np.argmax(tail <= np.sqrt(tol) * signal))
+        r = btf.pca_to_tolerance(X, signal, tol)
+        assert exact_rank <= r.rank <= exact_rank + 1
+        err = np.linalg.norm(X - r.coeffs @ r.basis)
+        assert err <= np.sqrt(tol) * signal * (1 + 1e-9)
+        np.testing.assert_allclose(err / signal, r.rel_error, rtol=1e-6)
+        np.testing.assert_allclose(r.basis @ r.basis.T, np.eye(r.rank), atol=1e-10)
+        again = btf.pca_to_tolerance(X, signal, tol)
+        np.testing.assert_array_equal(again.basis, r.basis)
+
+
+def test_the_max_rank_caps_the_randomised_pca():
+    rng = np.random.default_rng(6)
+    X = rng.normal(size=(200, 300))  # full rank: the tolerance needs far more than the cap
+    r = btf.pca_to_tolerance(X, float(np.linalg.norm(X)), 1e-4, max_rank=20)
+    assert r.rank == 20
+
+
+def test_a_block_is_compressed_as_its_patches_one_by_one():
+    # compress_block fits a block of patches at once; each patch must come out as if compressed alone
+    rng = np.random.default_rng(7)
+    B, M, T, C = 4, 40, 9, 3
+    dirs = np.stack([_dirs(M, rng) for _ in range(B)])
+    kd = rng.uniform(50, 200, (B, T, C))
+    ks = rng.uniform(10, 60, (B, T, C))
+    Y = np.stack([btf.phong_eval(kd[b], ks[b], [8.0, 32.0, 2.0, 16.0][b], dirs[b]) for b in range(B)])
+    Y += rng.normal(0, 2.0, Y.shape)
+    Y[1, :5] += 90.0  # outliers in one patch: it is refitted without them, the others are not
+    W = rng.random((B, M, T)) > 0.2
+    valid = rng.random((B, M)) > 0.1
+    block = btf.compress_block(Y, W, valid, dirs, max_rank=8)
+    for b in range(B):
+        one = btf.compress_patch(Y[b], W[b], valid[b], dirs[b], max_rank=8)
+        assert block[b].p == one.p and block[b].rank == one.rank
+        np.testing.assert_allclose(block[b].kd, one.kd, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(block[b].ks, one.ks, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(block[b].rms_error, one.rms_error, rtol=1e-9)
+    assert [pc.p for pc in block] == [8.0, 32.0, 2.0, 16.0]
