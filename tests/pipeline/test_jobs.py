@@ -140,3 +140,26 @@ def test_job_api_submit_status_cancel_retry_and_events(synth_capture, redis_url,
         keys = list(r.scan_iter(f"{key_prefix}*"))
         if keys:
             r.delete(*keys)
+
+
+def test_a_stage_redelivered_after_the_job_moved_on_is_skipped_and_stops_its_chain(synth_capture, redis_url,
+                                                                                   key_prefix, tmp_path):
+    # A worker that dies between finishing a stage and its late ack gets the stage redelivered while the
+    # job is already further on: rerunning prepare would recreate the store under the running stages.
+    from lightdome.pipeline.tasks import make_celery
+
+    settings = PipelineSettings(redis_url=redis_url, prefix=key_prefix)
+    app = make_celery(settings)
+    board = open_board(settings.board_url, key_prefix)
+    spec = _spec(synth_capture, tmp_path / "moved-on.zarr")
+    board.create("job-moved-on", spec, stages.n_blocks_of(spec["params"]))
+    board.stage_started("job-moved-on", "carve")
+    task = app.tasks["lightdome.pipeline.stage"]
+    res = task.apply(args=(spec, "job-moved-on", settings.board_url, key_prefix, "prepare"))
+    assert res.get() == {"stage": "prepare", "skipped": True}
+    assert not (tmp_path / "moved-on.zarr").exists()
+    assert board.get("job-moved-on")["stage"] == "carve"
+    # the same stage for a job that has not reached it yet does run
+    board.create("job-fresh", spec, stages.n_blocks_of(spec["params"]))
+    res = task.apply(args=(spec, "job-fresh", settings.board_url, key_prefix, "prepare"))
+    assert res.get()["seconds"] >= 0 and (tmp_path / "moved-on.zarr").is_dir()

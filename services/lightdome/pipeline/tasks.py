@@ -14,6 +14,7 @@ import uuid
 from celery import Celery, chain, chord
 from celery.exceptions import Ignore, Retry, SoftTimeLimitExceeded
 
+from lightdome.models.jobs import STAGES
 from lightdome.pipeline import stages
 from lightdome.pipeline.board import JobBoard, open_board
 from lightdome.pipeline.settings import PipelineSettings
@@ -37,7 +38,11 @@ def make_celery(settings: PipelineSettings) -> Celery:
     if settings.broker.startswith(("redis://", "rediss://")):
         transport = {"visibility_timeout": settings.visibility_timeout_s,
                      "unacked_restore_interval": max(1, min(10, int(settings.visibility_timeout_s / 4))),
-                     "unacked_restore_throttle": 1, "global_keyprefix": f"{settings.prefix}:"}
+                     "unacked_restore_throttle": 1,
+                     # the sweep holds a Redis lock for milliseconds; kombu's default expiry (300 s) means a
+                     # worker killed inside a sweep blocks every redelivery for five minutes
+                     "unacked_mutex_expire": max(5, min(60, int(settings.visibility_timeout_s / 2))),
+                     "global_keyprefix": f"{settings.prefix}:"}
     backend_opts = {"global_keyprefix": f"{settings.prefix}:"} if settings.result_backend.startswith("redis") else {}
     app.conf.update(
         task_default_queue=settings.queue,
@@ -93,6 +98,16 @@ def _guarded(task, job_id: str, board_url: str, prefix: str, stage: str, fn):
         raise
 
 
+def _already_past(rec: dict | None, stage: str) -> bool:
+    """Whether the job record shows the job over or at a later stage than ``stage``."""
+    if not rec:
+        return False
+    if rec.get("state") in ("succeeded", "failed", "cancelled"):
+        return True
+    current = rec.get("stage")
+    return current in STAGES and STAGES.index(current) > STAGES.index(stage)
+
+
 def _progress(board: JobBoard, job_id: str):
     def cb(stage: str, fraction: float, message: str = "") -> None:
         if stage != "blocks" and message:
@@ -107,6 +122,13 @@ def _register(app: Celery) -> None:
     @app.task(name="lightdome.pipeline.stage", **opts)
     def stage_task(self, spec: dict, job_id: str, board_url: str, prefix: str, stage: str):
         def work(board):
+            if _already_past(board.get(job_id), stage):
+                # A redelivered copy of a stage that finished (its worker died before the late ack): its
+                # successors were sent when it first returned, and rerunning it now would rewrite the
+                # store under them (prepare would even recreate it). Stop here, and stop the chain.
+                self.request.chain = None
+                board.event(job_id, "stage", stage, message=f"{stage}: redelivered after it finished; skipped")
+                return {"stage": stage, "skipped": True}
             board.stage_started(job_id, stage)
             return stages.SEQUENTIAL[stage](spec, _progress(board, job_id))
         return _guarded(self, job_id, board_url, prefix, stage, work)
