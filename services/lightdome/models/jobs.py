@@ -29,6 +29,12 @@ class PipelineParams(BaseModel):
     pca_error: Literal["energy", "rms"] = Field(
         "energy", description="energy: squared PCA error ≤ tolerance × signal energy; rms: ‖error‖ ≤ "
                               "tolerance × ‖signal‖ (stricter)")
+    ks_per: Literal["texel", "patch"] = Field(
+        "patch", description="Phong's specular coefficient per texel, or one per patch shared by its texels "
+                             "(pools the few samples that see a sharp highlight; see docs/pipeline.md)")
+    refit_without_outliers: bool = Field(
+        False, description="refit Phong without the entries whose residual exceeds the clamp (drops the "
+                           "peaks of sharp highlights along with the outliers; off by default)")
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
     exponents: list[float] = Field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64, 128],
                                    min_length=1, description="candidate Phong exponents (one chosen per patch)")

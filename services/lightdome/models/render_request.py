@@ -122,6 +122,9 @@ class RenderOptions(BaseModel):
     model_only: bool = Field(False, description="Phong alone, without the residual eigen-textures")
     patch_borders: bool = Field(False, description="debug view: draw patch borders")
     shadows: bool = Field(True, description="synthesise cast shadows for the deformed pose")
+    pixel_filter_px: float = Field(
+        0.6, ge=0.0, le=3.0, description="standard deviation (pixels) of the Gaussian pixel filter applied to "
+        "the shaded image (anti-aliasing of silhouettes and texture; 0: point samples at pixel centres)")
 
 
 class RenderRequest(BaseModel):

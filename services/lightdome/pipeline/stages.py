@@ -26,10 +26,10 @@ from lightdome.stores.btf import EXCLUSION_KINDS, BTFStore
 from lightdome.stores.capture import CaptureStore
 
 Progress = Callable[[str, float, str], None]
-# Phong with the patch's normal and directions ("patch", docs/stores.md) or each texel's own ("texel": the
-# render service reads such stores, but BTFStore.reconstruct and the documented plain-zarr formula do not
-# yet; on the simulated can it gained only 0.2 dB at held-out views). Written to attrs.phong_normals.
-PHONG_NORMALS = "patch"
+# Phong with the patch's normal and directions ("patch") or each texel's own normal and directions to the
+# sample's camera and lamp ("texel", docs/stores.md): a highlight then follows the surface's curvature
+# inside a patch instead of lighting the patch as one flat facet. Written to attrs.phong_normals.
+PHONG_NORMALS = "texel"
 
 
 class JobInputError(ValueError):
@@ -145,6 +145,20 @@ def radiometry_attrs(cap: CaptureStore) -> dict:
     }
 
 
+def sample_geometry(cap: CaptureStore) -> tuple[np.ndarray, np.ndarray]:
+    """Camera and lamp positions (M, 3) in the object frame at every frame's measured pose."""
+    cam = camera_of(cap)
+    lamp_d, _ = lamp_of(cap)
+    poses = cap.measured_poses()
+    cams = np.zeros((len(poses), 3))
+    lamps = np.zeros((len(poses), 3))
+    for m, pose in enumerate(poses):
+        R = object_rotation(*pose[:3])
+        cams[m] = R.T @ cam.position
+        lamps[m] = R.T @ lamp_position(pose[3], lamp_d)
+    return cams, lamps
+
+
 def record(store: BTFStore, stage: str, t0: float, figures: dict) -> dict:
     figures = dict(figures)
     figures["seconds"] = round(time.perf_counter() - t0, 4)
@@ -203,6 +217,11 @@ def prepare(spec: dict, progress: Progress = _noop) -> dict:
         "phong_normals": PHONG_NORMALS,
     })
     store.write_array("poses/measured", cap.measured_poses())
+    # where the camera and the lamp were, in the object frame, for every sample: a reader of the store
+    # needs them (not the Euler convention) for the per-texel Phong factors
+    cams, lamps = sample_geometry(cap)
+    store.write_array("samples/camera_position", cams)
+    store.write_array("samples/lamp_position", lamps)
     progress("prepare", 1.0, f"{cap.n_frames} frames, scan with {len(mesh.triangles)} triangles")
     return record(store, "prepare", t0, {"n_frames": cap.n_frames, "scan_triangles": len(mesh.triangles)})
 
@@ -954,8 +973,9 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
         ldir = normalize(L_o - x)
         nv = np.sum(n * vdir, 1)
         nl = np.sum(n * ldir, 1)
-        tnl[:, m] = np.maximum(nl, 0.0).reshape(Pb, T)
-        trv[:, m] = np.maximum(2.0 * nl * nv - np.sum(ldir * vdir, 1), 0.0).reshape(Pb, T)
+        f_nl, f_rv = btfmath.texel_phong_factors(x, n, c_o, L_o)  # the store's documented formula
+        tnl[:, m] = f_nl.reshape(Pb, T)
+        trv[:, m] = f_rv.reshape(Pb, T)
         # local directions of the whole patch (at its centre)
         tl, pl = local_angles(frame, normalize(L_o - centre))
         tv, pv = local_angles(frame, normalize(c_o - centre))
@@ -1044,7 +1064,9 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
         pcs = btfmath.compress_block(Y[idx], W[idx], valid[idx], dirs[idx], clamp=params["clamp"],
                                      tolerance=params["pca_tolerance"], max_rank=K, exponents=exps,
                                      measure=params.get("pca_error", "energy"),
-                                     terms=(tnl[idx], trv[idx]) if texel_phong else None)
+                                     terms=(tnl[idx], trv[idx]) if texel_phong else None,
+                                     ks_per=params.get("ks_per", "texel"),
+                                     refit_outliers=params.get("refit_without_outliers", True))
         for i, pc in zip(idx, pcs, strict=True):
             out["phong/kd"][i] = pc.kd.reshape(S, S, C)
             out["phong/ks"][i] = pc.ks.reshape(S, S, C)

@@ -298,6 +298,15 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
         border = np.any((near <= 0) | (near >= S - 1), axis=1)
         out[border] = [1.0, 0.0, 0.0]
     image.reshape(-1, 3)[pix] = out
+    image = image.astype(np.float32)
+    sigma = req.options.pixel_filter_px
+    if sigma > 0 and not req.options.patch_borders:
+        # A pixel is the mean over its area, not a point sample at its centre (the simulator's truth is
+        # rendered that way): the Gaussian pixel filter anti-aliases silhouettes and texture for about a
+        # millisecond, where 2 × 2 supersampling cost 2.6× the render and did less (docs/render.md).
+        import cv2
+
+        image = cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
     timings["shade"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
-    return RenderResult(image.astype(np.float32), mask, timings)
+    return RenderResult(image, mask, timings)

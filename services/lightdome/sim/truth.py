@@ -38,6 +38,7 @@ from lightdome.sim.textures import Texture
 
 LABEL_BACKDROP, LABEL_OBJECT, LABEL_PLATFORM = 0, 1, 2
 _EPS_MM = 0.05  # shadow-ray origin offset along the geometric normal
+REQUEST_SUPERSAMPLE = 4  # rays per pixel side for render-request truths (4 × 4 per pixel)
 
 
 @dataclass
@@ -199,11 +200,21 @@ class TruthRenderer:
         ops = [op.model_dump() if hasattr(op, "model_dump") else dict(op) for op in deformation]
         return deformlib.deform_points(self.mesh.vertices, ops, self.bbox_min, self.bbox_max)
 
-    def render_request(self, request: RenderRequest | dict) -> TruthImage:
-        """The exact image for a render-service request (object frame, no platform, no noise)."""
+    def render_request(self, request: RenderRequest | dict, supersample: int = REQUEST_SUPERSAMPLE) -> TruthImage:
+        """The exact image for a render-service request (object frame, no platform, no noise).
+
+        Each pixel is the mean of ``supersample``² rays on a regular grid over its area (what a sensor's
+        pixel integrates), not a point sample at its centre: a point-sampled truth aliases the texture and
+        the silhouette, and a comparison pixel for pixel then measures the aliasing of both images more
+        than the rendering. Labels are the majority of a pixel's rays; depth the nearest.
+        """
         req = request if isinstance(request, RenderRequest) else RenderRequest.model_validate(request)
         c = req.camera
-        cam = PinholeCamera.look_at(c.position, c.look_at, c.up, c.width, c.height, fov_deg=c.fov_deg)
+        k = int(supersample)
+        if not 1 <= k <= 8:
+            raise ValueError(f"supersample must be 1..8, not {supersample}")
+        # the same field of view on a k-times finer grid: sub-pixel centres average to the pixel centres
+        cam = PinholeCamera.look_at(c.position, c.look_at, c.up, c.width * k, c.height * k, fov_deg=c.fov_deg)
         verts = self.deformed_vertices(req.deformation) if req.deformation else self.mesh.vertices
         normals = self.vertex_normals(verts)
         tangents = deformlib.face_tangents(verts, self.mesh.faces, self.mesh.corner_uv)
@@ -219,7 +230,9 @@ class TruthRenderer:
         gain = self.gain()
         bg = 255.0 * np.asarray(req.background, float)
         out = self._render(cam, lights, (verts, normals, tangents), None, bg, gain, req.options.shadows)
-        out.meta.update({"gain": gain, "n_lights": len(lights)})
+        if k > 1:
+            out = _box_downsample(out, k)
+        out.meta.update({"gain": gain, "n_lights": len(lights), "supersample": k})
         return out
 
     # ---- the renderer -------------------------------------------------------------------------------
@@ -361,6 +374,18 @@ class TruthRenderer:
         linear = linear.reshape(H, W, 3)
         return TruthImage(linear, to_uint8(linear), labels.reshape(H, W), depth.reshape(H, W),
                           {"camera": cam.to_dict()})
+
+
+def _box_downsample(img: TruthImage, k: int) -> TruthImage:
+    """The k×k means of a render made on a k-times finer grid."""
+    H, W = img.labels.shape[0] // k, img.labels.shape[1] // k
+    linear = img.linear.reshape(H, k, W, k, 3).mean(axis=(1, 3)).astype(np.float32)
+    lab = img.labels.reshape(H, k, W, k).transpose(0, 2, 1, 3).reshape(H, W, k * k)
+    counts = np.stack([(lab == v).sum(-1) for v in range(3)], -1)
+    labels = np.argmax(counts, axis=-1).astype(np.uint8)  # ties: the lower label (backdrop first)
+    depth = img.depth.reshape(H, k, W, k).min(axis=(1, 3))
+    meta = dict(img.meta)
+    return TruthImage(linear, to_uint8(linear), labels, depth, meta)
 
 
 def _coincident_pairs(vertices: np.ndarray, tol_mm: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:

@@ -74,6 +74,9 @@ def register(sim_app: typer.Typer) -> None:
         width: int = typer.Option(None, "--width", help="Dome image width (with --pose)."),
         height: int = typer.Option(None, "--height", help="Dome image height (with --pose)."),
         no_object: bool = typer.Option(False, "--no-object", help="With --pose: a background plate."),
+        supersample: int = typer.Option(4, "--supersample", min=1, max=8,
+                                        help="With --request: rays per pixel side (the pixel's mean over "
+                                             "k×k rays; 1: a point sample at the centre)."),
     ) -> None:
         """Render the exact ground-truth image of a scene for a render request or a dome pose."""
         from lightdome.models.render_request import RenderRequest
@@ -101,7 +104,7 @@ def register(sim_app: typer.Typer) -> None:
             except ValueError as exc:
                 _fail(f"invalid render request {str(request)!r}: {exc}")
             try:
-                img = r.render_request(req)
+                img = r.render_request(req, supersample=supersample)
             except ValueError as exc:
                 _fail(str(exc))
         _write_image(out, img.linear, img.image)
