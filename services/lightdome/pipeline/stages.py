@@ -279,6 +279,17 @@ def backdrop_of(plate: np.ndarray, threshold: float) -> np.ndarray:
     return out
 
 
+def _plate_platform(cap: CaptureStore, lam: float, threshold: float, cam: PinholeCamera) -> np.ndarray:
+    """Pixels (H, W) where the plate for lamp angle ``lam`` differs from its backdrop (the platform at
+    rest), dilated by a few pixels."""
+    import cv2
+
+    plate = cap.background_for(lam)
+    m = (_max_channel_absdiff(plate, backdrop_of(plate, threshold)) > threshold).astype(np.uint8)
+    r = max(2, cam.width // 160)
+    return cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+
+
 def true_masks_for(capture_url: str, cap: CaptureStore, frames: np.ndarray) -> np.ndarray | None:
     """Ground-truth object masks of ``frames`` where the capture is simulated, else None.
 
@@ -652,6 +663,11 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
     sub = np.linspace(0, len(poses) - 1, min(8, len(poses))).round().astype(int)
     step = max(1, int(round(cam.width / 160)))  # score silhouettes at about 160 px wide: fast, precise enough
     target = masks[sub][:, ::step, ::step]
+    # Where a frame's plate shows the platform at rest, the silhouette cannot tell the object from the
+    # platform (a dark object part over the rest-platform's image looks like the plate): leave those pixels
+    # out of the score, or the refinement follows the silhouette's bite out of the object's bottom.
+    reliable = np.stack([~_plate_platform(cap, poses[i, 3], params["silhouette_threshold"], cam)[::step, ::step]
+                         for i in sub])
 
     scan_scene = _raycast_scene(sv, sf)
     origin, dirs = cam.pixel_rays()
@@ -659,7 +675,7 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
 
     def score(Tm):
         rm = render_masks_moved(scan_scene, Tm, cam, poses[sub], step, rays)
-        return float(np.mean([iou(rm[i], target[i]) for i in range(len(sub))]))
+        return float(np.mean([iou(rm[i] & reliable[i], target[i] & reliable[i]) for i in range(len(sub))]))
 
     progress("align", 0.1, "global registration")
     candidates = register_scan(scan, hv, hf, voxel, params["seed"], score=score)
