@@ -40,7 +40,9 @@ def test_can_stages_against_ground_truth(can_store):
     assert al["continuous_symmetries"] == 1 and al["symmetry_used"]
     assert al["rotation_error_deg"] < 5.0
     assert al["axis_error_deg"] < 5.0
-    assert al["rotation_error_deg"] >= al["axis_error_deg"] - 1e-6  # the axis error is part of it
+    # the axis error is part of the rotation error; the latter comes from a linearised projection (the turn
+    # about the axis removed from the rotation vector), so allow a second-order difference
+    assert al["rotation_error_deg"] >= 0.98 * al["axis_error_deg"] - 1e-3
     assert al["translation_error_mm"] < 2.0
     assert al["surface_rms_mm"] < 2.0 and al["surface_rms_floor_mm"] <= al["surface_rms_mm"] + 0.05
     assert al["true_surface"] == "scene mesh"

@@ -22,11 +22,33 @@ def _req(**kw) -> RenderRequest:
 
 
 def test_render_shows_the_object_and_respects_the_background(cyl, rasterizer):
+    import cv2
+
     res = render(cyl, _req(background=[0.2, 0.4, 0.6]), rasterizer)
     assert res.image.shape == (SIZE, SIZE, 3) and res.image.dtype == np.float32
     assert 0.05 < res.mask.mean() < 0.6
-    assert np.allclose(res.image[~res.mask], [0.2, 0.4, 0.6])
+    # the pixel filter (σ = 0.6 px by default) blends only a few pixels around the silhouette
+    near = cv2.dilate(res.mask.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    assert np.allclose(res.image[~near], [0.2, 0.4, 0.6])
     assert res.image[res.mask].mean() > 0.05
+    # without the filter every pixel off the object is the background exactly
+    sharp = render(cyl, _req(background=[0.2, 0.4, 0.6], options={"pixel_filter_px": 0}), rasterizer)
+    np.testing.assert_array_equal(sharp.mask, res.mask)
+    assert np.allclose(sharp.image[~sharp.mask], [0.2, 0.4, 0.6])
+
+
+def test_the_pixel_filter_anti_aliases_the_silhouette(cyl, rasterizer):
+    # silhouette pixels become a blend of object and background: the filtered image is the sharp one
+    # convolved with the Gaussian, so its edge pixels lie strictly between the two
+    import cv2
+
+    sharp = render(cyl, _req(background=[1.0, 1.0, 1.0], options={"pixel_filter_px": 0}), rasterizer)
+    soft = render(cyl, _req(background=[1.0, 1.0, 1.0], options={"pixel_filter_px": 0.8}), rasterizer)
+    np.testing.assert_allclose(soft.image, cv2.GaussianBlur(sharp.image, (0, 0), 0.8,
+                                                            borderType=cv2.BORDER_REPLICATE), atol=1e-6)
+    ring = (cv2.dilate(sharp.mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0) & ~sharp.mask
+    assert ring.any()
+    assert np.all(soft.image[ring].mean(axis=1) < 0.999)  # background pixels next to the object darken
 
 
 def test_lamps_add_linearly(cyl, rasterizer):

@@ -148,10 +148,29 @@ def can_small():
 def test_request_reproduces_the_dome_and_turning_everything_together_changes_nothing(can_small, pose):
     r = can_small
     dome = r.render_pose(*pose, 30.0, platform=False)
-    req = r.render_request(_request_for_pose(r, pose, 30.0))
+    req = r.render_request(_request_for_pose(r, pose, 30.0), supersample=1)  # the dome point-samples
     diff = np.abs(dome.linear - req.linear)
     assert np.mean(diff) < 0.05 and np.quantile(diff, 0.995) < 2.0
     assert (dome.labels == req.labels).mean() > 0.998
+
+
+def test_a_request_truth_is_the_mean_over_each_pixels_area(can_small):
+    # supersample k: the pixel is the mean of a k×k grid of rays over its area, i.e. a point-sampled render
+    # on a k-times finer grid of the same field of view, box-filtered
+    r = can_small
+    body = _request_for_pose(r, (35, 25, -50), 30.0)
+    fine = dict(body, camera={**body["camera"], "width": body["camera"]["width"] * 3,
+                              "height": body["camera"]["height"] * 3})
+    point = r.render_request(fine, supersample=1).linear
+    area = r.render_request(body, supersample=3)
+    H, W = area.labels.shape
+    np.testing.assert_allclose(area.linear, point.reshape(H, 3, W, 3, 3).mean(axis=(1, 3)), atol=1e-3)
+    assert area.meta["supersample"] == 3
+    # silhouette pixels labelled backdrop (fewer than half their rays hit the object) are blends
+    mixed = (area.labels == 0) & (np.abs(area.linear - area.linear[0, 0]).max(-1) > 1.0)
+    assert mixed.any()
+    with pytest.raises(ValueError, match="supersample"):
+        r.render_request(body, supersample=0)
 
 
 def test_lamps_add_linearly_and_falloff(can_small):

@@ -38,7 +38,9 @@ from __future__ import annotations
 import numpy as np
 
 SCHEMES = ("shepard", "barycentric", "nearest")
-DEFAULT_K = 5  # a 4-simplex has 5 vertices: the Shepard neighbourhood matches the barycentric support
+# Shepard neighbourhood: 8 beat the 5 vertices of a 4-simplex by 0.03–0.16 dB on the simulated can, cloth and
+# dog (fixed and random held-out views; the can's deformed case lost 0.05–0.07 dB)
+DEFAULT_K = 8
 HALF_VECTOR_WEIGHT = 2.0
 
 
