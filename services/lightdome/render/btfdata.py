@@ -57,12 +57,15 @@ class BTFData:
     face_normals: np.ndarray = field(init=False)  # (F, 3) unit normals of the undeformed mesh
     texel_phong: bool = field(init=False)  # attrs.phong_normals == "texel": Phong per texel normal
     texel_vn: np.ndarray | None = field(init=False, default=None)  # rest vertex normals at texels
+    rest_texel_points: np.ndarray = field(init=False)  # (P, S, S, 3) texel positions on the rest mesh
+    mean_nonzero: bool = field(init=False)  # pca/mean is zero in uncentred stores: skip adding it
     _delaunay: interp.DelaunayCache | None = field(init=False, default=None)
     _lock: threading.Lock = field(init=False, default_factory=threading.Lock)
 
     def __post_init__(self):
         self.embedded = interp.embed(self.dirs)
-        pos = self.texel_points(self.vertices)
+        pos = self.rest_texel_points = self.texel_points(self.vertices)
+        self.mean_nonzero = bool(np.any(self.mean))
         self.grid_o, self.grid_du, self.grid_dv = shading.fit_patch_grids(pos, self.texel_ok)
         self.grid_G = shading.grid_inverse(self.grid_du, self.grid_dv)
         self.bbox = reference_bbox(self.vertices)

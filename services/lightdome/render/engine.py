@@ -96,7 +96,10 @@ def _texel_phong(data: BTFData, geo: _Geometry, vis: np.ndarray, flipped: np.nda
     """Phong textures (Pv, L, S, S, 3) with each texel's own normal and directions, for stores fitted that
     way (``attrs.phong_normals == "texel"``). Deformed texel normals: the stored normal turned by the
     smallest rotation taking the interpolated vertex normal of the rest mesh to the deformed one."""
-    pos = data.texel_points_of(geo.verts, vis)  # (Pv, S, S, 3)
+    if geo.verts is data.vertices:  # undeformed: the rest positions, computed once per store
+        pos = data.rest_texel_points[vis]
+    else:
+        pos = data.texel_points_of(geo.verts, vis)  # (Pv, S, S, 3)
     n = data.texel_normal[vis]
     if geo.verts is not data.vertices:
         from lightdome.core.deform import vertex_normals
@@ -107,20 +110,31 @@ def _texel_phong(data: BTFData, geo: _Geometry, vis: np.ndarray, flipped: np.nda
         vn1 = np.einsum("pij,pstj->psti", cof, data.texel_vn[vis])
         vn2 = data.texel_points_of(vertex_normals(geo.verts, data.faces), vis)
         n = np.einsum("pstij,pstj->psti", shading.minimal_rotation(vn1, vn2), n)
-    n = normalize(np.where(flipped[:, None, None, None], -n, n))
-    v = normalize(cam_pos[None, None, None] - pos)
+        n = _unit(n)  # the stored normals are unit already; deformed ones need it
+    if flipped.any():
+        n = np.where(flipped[:, None, None, None], -n, n)
+    v = _unit(cam_pos[None, None, None] - pos)
     out = np.empty((len(vis), len(lights)) + data.kd.shape[1:], np.float64)
     pe = data.p_exp[vis][:, None, None]
+    kd, ks = data.kd[vis], data.ks[vis]
+    nv = _dot(n, v)
     for k, light in enumerate(lights):
         if light.position is not None:
-            l = normalize(np.asarray(light.position, float)[None, None, None] - pos)  # noqa: E741
+            l = _unit(np.asarray(light.position, float)[None, None, None] - pos)  # noqa: E741
         else:
             l = np.broadcast_to(normalize(np.asarray(light.direction, float)), pos.shape)  # noqa: E741
-        nl = np.sum(n * l, axis=-1)
-        rv = 2.0 * nl * np.sum(n * v, axis=-1) - np.sum(l * v, axis=-1)
-        out[:, k] = (np.maximum(nl, 0.0)[..., None] * data.kd[vis]
-                     + (np.maximum(rv, 0.0) ** pe)[..., None] * data.ks[vis])
+        nl = _dot(n, l)
+        rv = 2.0 * nl * nv - _dot(l, v)
+        out[:, k] = np.maximum(nl, 0.0)[..., None] * kd + (np.maximum(rv, 0.0) ** pe)[..., None] * ks
     return out
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,...i->...", a, b)
+
+
+def _unit(a: np.ndarray) -> np.ndarray:
+    return a / np.sqrt(np.maximum(_dot(a, a), 1e-24))[..., None]
 
 
 def _shadow_mask(scene, points: np.ndarray, normals: np.ndarray, lights, eps: float) -> np.ndarray:
@@ -262,8 +276,14 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     else:
         tex = (nl[:, :, None, None, None] * kd[:, None] + spec[:, :, None, None, None] * ks[:, None])
     if not req.options.model_only:
-        coef = interp.interpolate(data.coeffs[vis], w)  # (Pv, L, K)
-        resid = data.mean[vis][:, None] + np.einsum("plk,pkstc->plstc", coef, data.basis[vis])
+        # the basis is stored padded to max_rank: multiply only up to the largest rank among these patches
+        # (a copy of the padded basis of every visible patch was a third of the render's time)
+        kmax = int(data.rank[vis].max()) if len(vis) else 0
+        coef = interp.interpolate(data.coeffs[vis][:, :, :kmax], w)  # (Pv, L, kmax)
+        Pv = len(vis)
+        resid = np.matmul(coef, data.basis[vis, :kmax].reshape(Pv, kmax, -1)).reshape(tex.shape)
+        if data.mean_nonzero:
+            resid = resid + data.mean[vis][:, None]
         fade = np.clip(l_loc[..., 2] / HORIZON_FADE, 0.0, 1.0)
         tex = tex + fade[:, :, None, None, None] * resid
     timings["reconstruct"] = time.perf_counter() - t
