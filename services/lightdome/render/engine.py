@@ -91,15 +91,11 @@ def _coefficient_weights(data: BTFData, scheme: str, vis: np.ndarray, query: np.
     return interp.shepard_weights(samples, valid, query)
 
 
-def _texel_phong(data: BTFData, geo: _Geometry, vis: np.ndarray, flipped: np.ndarray, lights,
-                 cam_pos: np.ndarray) -> np.ndarray:
-    """Phong textures (Pv, L, S, S, 3) with each texel's own normal and directions, for stores fitted that
-    way (``attrs.phong_normals == "texel"``). Deformed texel normals: the stored normal turned by the
-    smallest rotation taking the interpolated vertex normal of the rest mesh to the deformed one."""
-    if geo.verts is data.vertices:  # undeformed: the rest positions, computed once per store
-        pos = data.rest_texel_points[vis]
-    else:
-        pos = data.texel_points_of(geo.verts, vis)  # (Pv, S, S, 3)
+def _texel_normals(data: BTFData, geo: _Geometry, vis: np.ndarray, flipped: np.ndarray) -> np.ndarray:
+    """Unit texel normals (Pv, S, S, 3) of the visible patches, for stores fitted with per-texel Phong
+    (``attrs.phong_normals == "texel"``). Deformed: the stored normal turned by the patch's Jacobian, then
+    by the smallest rotation taking the interpolated vertex normal of the rest mesh to the deformed one.
+    ``flipped``: patches seen from behind (their normals turn round)."""
     n = data.texel_normal[vis]
     if geo.verts is not data.vertices:
         from lightdome.core.deform import vertex_normals
@@ -113,20 +109,22 @@ def _texel_phong(data: BTFData, geo: _Geometry, vis: np.ndarray, flipped: np.nda
         n = _unit(n)  # the stored normals are unit already; deformed ones need it
     if flipped.any():
         n = np.where(flipped[:, None, None, None], -n, n)
-    v = _unit(cam_pos[None, None, None] - pos)
-    out = np.empty((len(vis), len(lights)) + data.kd.shape[1:], np.float64)
-    pe = data.p_exp[vis][:, None, None]
-    kd, ks = data.kd[vis], data.ks[vis]
-    nv = _dot(n, v)
-    for k, light in enumerate(lights):
-        if light.position is not None:
-            l = _unit(np.asarray(light.position, float)[None, None, None] - pos)  # noqa: E741
-        else:
-            l = np.broadcast_to(normalize(np.asarray(light.direction, float)), pos.shape)  # noqa: E741
-        nl = _dot(n, l)
-        rv = 2.0 * nl * nv - _dot(l, v)
-        out[:, k] = np.maximum(nl, 0.0)[..., None] * kd + (np.maximum(rv, 0.0) ** pe)[..., None] * ks
-    return out
+    return n
+
+
+def _pixel_phong(n: np.ndarray, x: np.ndarray, kd: np.ndarray, ks: np.ndarray, pe: np.ndarray, light,
+                 cam_pos: np.ndarray) -> np.ndarray:
+    """Phong (N, 3) at surface points ``x`` (N, 3) with unit normals ``n``, texture maps ``kd``, ``ks``
+    (N, 3) and exponents ``pe`` (N,) already sampled at the pixels: the store's per-texel Phong
+    (docs/stores.md), evaluated where the pixel's ray meets the surface."""
+    v = _unit(cam_pos[None] - x)
+    if light.position is not None:
+        l = _unit(np.asarray(light.position, float)[None] - x)  # noqa: E741
+    else:
+        l = np.broadcast_to(normalize(np.asarray(light.direction, float)), x.shape)  # noqa: E741
+    nl = _dot(n, l)
+    rv = 2.0 * nl * _dot(n, v) - _dot(l, v)
+    return np.maximum(nl, 0.0)[:, None] * kd + (np.maximum(rv, 0.0) ** pe)[:, None] * ks
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -225,9 +223,10 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
         x_def = origin[None] + tt[:, None] * d
         x_obj = np.einsum("nj,njk->nk", bary, data.vertices[data.faces[f]])
         fn2 = normalize(np.cross(tri2[:, 1] - tri2[:, 0], tri2[:, 2] - tri2[:, 0]))
-    finite = np.isfinite(x_obj).all(axis=1) & np.isfinite(x_def).all(axis=1) & np.isfinite(fn2).all(axis=1)
+    finite = np.isfinite(x_obj.sum(axis=1) + x_def.sum(axis=1) + fn2.sum(axis=1))  # NaN/inf propagate
     if not finite.all():  # pixels on degenerate (zero-area) faces: leave them background
-        pix, f, x_def, x_obj, fn2 = pix[finite], f[finite], x_def[finite], x_obj[finite], fn2[finite]
+        pix, f, x_def, x_obj, fn2, d = (pix[finite], f[finite], x_def[finite], x_obj[finite], fn2[finite],
+                                        d[finite])
         mask = mask.copy()
         mask.ravel()[np.flatnonzero(fid.ravel() >= 0)[~finite]] = False
         if not pix.size:
@@ -247,8 +246,15 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     # A pixel sees the back of its patch when both its face and the patch turn away from the camera (a
     # sheet seen from behind). The store only holds the front (backfacing samples are excluded), so the
     # back shows the front's data in the mirrored frame (t, -b, -n), as a two-sided material would.
-    back = (np.sum(fn2 * d, axis=1) > 0) & (np.sum(geo.frames[p, 2] * d, axis=1) > 0)
-    keys, p_local = np.unique(p * 2 + back, return_inverse=True)
+    back = (_dot(fn2, d) > 0) & (_dot(geo.frames[p, 2], d) > 0)
+    # the distinct (patch, side) codes and each pixel's index among them (np.unique without the sort)
+    code = p * 2 + back
+    seen = np.zeros(2 * len(geo.frames), bool)
+    seen[code] = True
+    keys = np.flatnonzero(seen)
+    local = np.empty(len(seen), np.int64)
+    local[keys] = np.arange(len(keys))
+    p_local = local[code]
     vis = keys // 2  # the store patch of each (patch, side)
     frames = geo.frames[vis].copy()
     frames[keys % 2 == 1, 1:] *= -1.0
@@ -272,7 +278,10 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     query = interp.embed_vectors(l_loc, v_loc_l)  # (Pv, L, 4)
     w = _coefficient_weights(data, req.options.interpolation, vis, query)  # (Pv, L, M)
     if data.texel_phong:
-        tex = _texel_phong(data, geo, vis, keys % 2 == 1, lights, cam.position)
+        # Phong per pixel below (each pixel's interpolated texel normal and its own directions); the
+        # textures carry the residual alone
+        tex = np.zeros((len(vis), L) + kd.shape[1:])
+        texel_n = _texel_normals(data, geo, vis, keys % 2 == 1)
     else:
         tex = (nl[:, :, None, None, None] * kd[:, None] + spec[:, :, None, None, None] * ks[:, None])
     if not req.options.model_only:
@@ -308,11 +317,26 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
         scene = data.rest_ray_scene() if geo.verts is data.vertices else ray_scene(geo.verts, data.faces)
         gain *= _shadow_mask(scene, x_def, fn2, lights, eps=1e-3 * diag)
     out = np.zeros((len(pix), 3))
-    tex_flat = tex.reshape(-1, 3)  # (Pv·L·S·S, 3)
-    for k, light in enumerate(lights):  # one lamp at a time keeps memory at (N, 4, 3)
-        idx = (p_local[:, None] * L + k) * (S * S) + flat
-        val = np.einsum("nt,ntc->nc", wts, tex_flat[idx])  # 8-bit units
-        out += val * (gain[:, k:k + 1] * np.asarray(light.color, float)[None]) / 255.0
+    tap = p_local[:, None] * (S * S) + flat  # (N, 4): texels of the visible patches under each pixel
+    if data.texel_phong:
+        # one gather and one bilinear sum for everything a pixel takes from its texels: the residual of
+        # every lamp, kd, ks and the normal (separate gathers cost twice as much)
+        Pv = len(vis)
+        per_texel = np.concatenate([tex.transpose(0, 2, 3, 1, 4).reshape(Pv, S, S, L * 3), kd, ks, texel_n],
+                                   axis=-1).reshape(Pv * S * S, -1)
+        sampled = np.einsum("nt,ntc->nc", wts, per_texel[tap])
+        kd_px, ks_px = sampled[:, 3 * L:3 * L + 3], sampled[:, 3 * L + 3:3 * L + 6]
+        n_px = _unit(sampled[:, 3 * L + 6:])
+        pe_px = data.p_exp[p]
+        for k, light in enumerate(lights):
+            val = sampled[:, 3 * k:3 * k + 3] + _pixel_phong(n_px, x_def, kd_px, ks_px, pe_px, light, cam.position)
+            out += val * (gain[:, k:k + 1] * np.asarray(light.color, float)[None]) / 255.0
+    else:
+        tex_flat = tex.reshape(-1, 3)  # (Pv·L·S·S, 3)
+        for k, light in enumerate(lights):  # one lamp at a time keeps memory at (N, 4, 3)
+            idx = (p_local[:, None] * L + k) * (S * S) + flat
+            val = np.einsum("nt,ntc->nc", wts, tex_flat[idx])  # 8-bit units
+            out += val * (gain[:, k:k + 1] * np.asarray(light.color, float)[None]) / 255.0
     if req.options.patch_borders:
         near = np.rint(ij)
         border = np.any((near <= 0) | (near >= S - 1), axis=1)
