@@ -624,6 +624,10 @@ def _rotation_angle(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
+FINE_REFINE_FEV = 40  # score evaluations of the final full-resolution silhouette refinement (0: none)
+FINE_REFINE_FRAMES = 8  # frames it scores
+
+
 def refine_on_silhouettes(T: np.ndarray, score, centre: np.ndarray, voxel: float, maxfev: int = 45):
     """Powell search over a small rotation about ``centre`` and a translation maximising ``score(T)``."""
     from scipy.optimize import minimize
@@ -706,6 +710,24 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
         if best is None or iou_r > best[0] + 1e-9:
             best = (iou_r, Tr, fit_, rmse_)
     refined_iou, T, fitness, rmse = best
+    if params["refine_silhouettes"] and FINE_REFINE_FEV:
+        # a last, finer pass on the winner: twice the frames at twice the resolution, smaller steps (the
+        # coarse score at ~160 px wide moves the mesh in steps of a third of a millimetre at best)
+        fstep = max(1, step // 2)
+        fsub = np.linspace(0, len(poses) - 1, min(FINE_REFINE_FRAMES, len(poses))).round().astype(int)
+        ftarget = masks[fsub][:, ::fstep, ::fstep]
+        freliable = np.stack([~_plate_platform(cap, poses[i, 3], params["silhouette_threshold"], cam)[::fstep, ::fstep]
+                              for i in fsub])
+        frays = (origin, np.ascontiguousarray(dirs[::fstep, ::fstep]))
+
+        def fine_score(Tm):
+            rm = render_masks_moved(scan_scene, Tm, cam, poses[fsub], fstep, frays)
+            return float(np.mean([iou(rm[i] & freliable[i], ftarget[i] & freliable[i]) for i in range(len(fsub))]))
+
+        before = fine_score(T)
+        Tf, after = refine_on_silhouettes(T, fine_score, _transform(T, sv).mean(0), voxel / 2, FINE_REFINE_FEV)
+        if after > before:
+            T = Tf
     # full-capture reprojection IoU
     allm = render_masks_moved(scan_scene, T, cam, poses, step, rays)
     full = masks[:, ::step, ::step]
