@@ -281,13 +281,18 @@ def backdrop_of(plate: np.ndarray, threshold: float) -> np.ndarray:
 
 def _plate_platform(cap: CaptureStore, lam: float, threshold: float, cam: PinholeCamera) -> np.ndarray:
     """Pixels (H, W) where the plate for lamp angle ``lam`` differs from its backdrop (the platform at
-    rest), dilated by a few pixels."""
+    rest), dilated by a few pixels; computed once per plate."""
     import cv2
 
+    cache = cap.__dict__.setdefault("_plate_platform_cache", {})
+    key = (float(lam), float(threshold))
+    if key in cache:
+        return cache[key]
     plate = cap.background_for(lam)
     m = (_max_channel_absdiff(plate, backdrop_of(plate, threshold)) > threshold).astype(np.uint8)
     r = max(2, cam.width // 160)
-    return cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    cache[key] = cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    return cache[key]
 
 
 def true_masks_for(capture_url: str, cap: CaptureStore, frames: np.ndarray) -> np.ndarray | None:
@@ -624,6 +629,8 @@ def _rotation_angle(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
+COARSE_CANDIDATES = 3  # distinct ICP results refined on the coarse silhouette score
+COARSE_REFINE_FEV = 45  # score evaluations of each coarse refinement
 FINE_REFINE_FEV = 40  # score evaluations of the final full-resolution silhouette refinement (0: none)
 FINE_REFINE_FRAMES = 8  # frames it scores
 
@@ -697,13 +704,13 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
     for cand in scored:
         if all(_rotation_angle(cand[2][:3, :3] @ d[2][:3, :3].T) > 5.0 for d in distinct):
             distinct.append(cand)
-        if len(distinct) == (3 if params["refine_silhouettes"] else 1):
+        if len(distinct) == (COARSE_CANDIDATES if params["refine_silhouettes"] else 1):
             break
     iou0 = distinct[0][0]
     progress("align", 0.5, f"{len(candidates)} ICP candidates, best silhouette IoU {iou0:.3f}")
     best = None
     for cand_iou, _k, Tc, fit_, rmse_ in distinct:
-        Tr, iou_r = (refine_on_silhouettes(Tc, score, _transform(Tc, sv).mean(0), voxel)
+        Tr, iou_r = (refine_on_silhouettes(Tc, score, _transform(Tc, sv).mean(0), voxel, COARSE_REFINE_FEV)
                      if params["refine_silhouettes"] else (Tc, cand_iou))
         if iou_r < cand_iou:
             Tr, iou_r = Tc, cand_iou
