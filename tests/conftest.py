@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
+import signal
+import subprocess
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -30,6 +34,40 @@ def wait_for(condition: Callable[[], object], timeout: float = 30.0, interval: f
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout}s waiting for {what}" +
                          (f" (last error: {last_exc!r})" if last_exc else ""))
+
+
+def stop_process(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 10.0,
+                 group: bool = False) -> int:
+    """Send ``sig`` (to the process group with ``group``: for processes started with
+    ``start_new_session``), wait up to ``timeout`` s, then SIGKILL; returns the exit status."""
+    def send(s):
+        try:
+            os.killpg(proc.pid, s) if group else proc.send_signal(s)
+        except ProcessLookupError:
+            pass
+
+    if proc.poll() is None:
+        send(sig)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            send(signal.SIGKILL)
+            proc.wait()
+    return proc.returncode
+
+
+@contextlib.contextmanager
+def ready_process(argv: list[str], ready: Path, env: dict, what: str,
+                  timeout: float = 60.0, stop_timeout: float = 20.0) -> Iterator[tuple[subprocess.Popen, dict]]:
+    """A subprocess that writes a JSON ready file when it serves: yields (process, the file's contents) and
+    stops it (SIGTERM, then SIGKILL) on exit."""
+    proc = subprocess.Popen(argv, env=env, stdin=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: ready.exists() or proc.poll() is not None, timeout, what=f"{what} to start")
+        assert proc.poll() is None, f"{what} exited early"
+        yield proc, json.loads(ready.read_text())
+    finally:
+        stop_process(proc, timeout=stop_timeout)
 
 
 @pytest.fixture

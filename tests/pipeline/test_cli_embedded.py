@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +15,7 @@ import pytest
 import zarr
 
 from lightdome.stores.btf import BTFStore
-from tests.conftest import REPO
+from tests.conftest import REPO, stop_process
 from tests.pipeline.conftest import SMALL
 
 
@@ -42,11 +41,7 @@ def test_process_eager_and_embedded_broker_agree(synth_capture, tmp_path, artifa
                                 cwd=REPO)
         assert queued.returncode == 0, queued.stdout + queued.stderr
     finally:
-        os.killpg(worker.pid, signal.SIGTERM)
-        try:
-            worker.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(worker.pid, signal.SIGKILL)
+        stop_process(worker, timeout=15, group=True)
         log.close()
     assert (tmp_path / "data" / "broker.sqlite").exists()  # the embedded broker really carried it
     q = BTFStore.open(str(tmp_path / "queued.zarr")).quality

@@ -5,10 +5,7 @@ rendering, and frames whose readout is lost are exposed again."""
 from __future__ import annotations
 
 import contextlib
-import json
 import os
-import signal
-import subprocess
 import sys
 
 import numpy as np
@@ -22,7 +19,7 @@ from lightdome.rig.capture import SAMPLE_SIM_CONFIG
 from lightdome.rig.controller import RigController
 from lightdome.sim.scenes import load_scene
 from lightdome.sim.truth import TruthRenderer
-from tests.conftest import wait_for
+from tests.conftest import ready_process, wait_for
 from tests.rig.conftest import AUTH, TOKEN
 
 W, H = 64, 48
@@ -34,21 +31,11 @@ def _dome(base, cfg: RigConfig):
     cfg_path = base / "rig.json"
     cfg_path.write_text(cfg.model_dump_json())
     env = {k: v for k, v in os.environ.items() if k != "LIGHTDOME_TOKEN"}  # world controls without a token
-    proc = subprocess.Popen([sys.executable, "-m", "lightdome", "sim", "dome", "--scene", "can",
-                             "--config", str(cfg_path), "--port", "0", "--ready-file", str(ready),
-                             "--time-scale", "0", "--width", str(W), "--height", str(H), "--seed", "3"],
-                            env=env, stdin=subprocess.DEVNULL)
-    try:
-        wait_for(lambda: ready.exists() or proc.poll() is not None, 60, what="the dome to start")
-        assert proc.poll() is None, "lightdome sim dome exited early"
-        yield json.loads(ready.read_text())["url"]
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    with ready_process([sys.executable, "-m", "lightdome", "sim", "dome", "--scene", "can",
+                        "--config", str(cfg_path), "--port", "0", "--ready-file", str(ready),
+                        "--time-scale", "0", "--width", str(W), "--height", str(H), "--seed", "3"],
+                       ready, env, "lightdome sim dome") as (_, info):
+        yield info["url"]
 
 
 def test_session_on_the_triggered_dome_camera_stores_each_frame_at_its_measured_pose(short_dir):

@@ -3,10 +3,7 @@ dynamixel-sdk over the emulator's pty, frames and scans through the hardware-pro
 
 from __future__ import annotations
 
-import json
 import os
-import signal
-import subprocess
 import sys
 
 import numpy as np
@@ -26,7 +23,7 @@ from lightdome.hardware.sim_devices import SimDomeCamera, SimDomeScanner, SimDom
 from lightdome.models.rig_config import AxisConfig, RigConfig
 from lightdome.sim.scenes import load_scene
 from lightdome.sim.truth import TruthRenderer
-from tests.conftest import wait_for
+from tests.conftest import ready_process, wait_for
 
 ADDR_TORQUE_ENABLE, ADDR_GOAL_POSITION, ADDR_PRESENT_POSITION = 64, 116, 132
 TOKEN = "dome-test-token"
@@ -44,23 +41,12 @@ def dome(tmp_path):
     config = tmp_path / "rig.yaml"
     config.write_text(yaml.safe_dump(RIG.model_dump(mode="json")))
     env = dict(os.environ, LIGHTDOME_TOKEN=TOKEN)
-    proc = subprocess.Popen([sys.executable, "-m", "lightdome", "sim", "dome", "--scene", "can",
-                             "--config", str(config), "--link", str(link), "--port", "0",
-                             "--ready-file", str(ready), "--time-scale", "0", "--width", str(W),
-                             "--height", str(H)],
-                            env=env, stdin=subprocess.DEVNULL)
-    try:
-        wait_for(lambda: ready.exists() or proc.poll() is not None, 60, what="the dome to start")
-        assert proc.poll() is None, "lightdome sim dome exited early"
-        info = json.loads(ready.read_text())
+    with ready_process([sys.executable, "-m", "lightdome", "sim", "dome", "--scene", "can",
+                        "--config", str(config), "--link", str(link), "--port", "0",
+                        "--ready-file", str(ready), "--time-scale", "0", "--width", str(W),
+                        "--height", str(H)],
+                       ready, env, "lightdome sim dome") as (proc, info):
         yield info, link
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, f"the dome exited with {proc.returncode} on SIGTERM"
     assert not link.is_symlink(), "the dome left its pty link behind"
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -13,7 +12,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.conftest import REPO, wait_for
+from tests.conftest import REPO, stop_process, wait_for
 
 TOKEN = "test-token-7"
 STANDINS = Path(__file__).with_name("standins.py")
@@ -32,13 +31,7 @@ def start(argv: list[str], log: Path, env: dict | None = None) -> subprocess.Pop
 
 
 def stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+    stop_process(proc, timeout=10, group=True)
 
 
 def healthy(url: str) -> bool:
