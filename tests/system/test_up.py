@@ -198,7 +198,7 @@ def test_job_with_its_btf_store_on_s3(up, s3):
 def test_dashboard_whole_flow_on_the_real_services(up, artifacts_dir):
     """The dashboard in headless Chromium on the real stack: capture, process, object, render, truth."""
     sync_api = pytest.importorskip("playwright.sync_api")
-    from tests.web.test_dashboard import ARGS, CHROMIUM, give_token
+    from tests.web.test_dashboard import ARGS, CHROMIUM, start_capture, submit_job
 
     expect = sync_api.expect
     with sync_api.sync_playwright() as p:
@@ -211,22 +211,12 @@ def test_dashboard_whole_flow_on_the_real_services(up, artifacts_dir):
         expect(page.locator("#servo-table tbody tr")).to_have_count(4)
         page.screenshot(path=str(artifacts_dir / "rig.png"), full_page=True)
 
-        page.goto("/#/capture")
-        page.select_option("#plan", "tiny-8")
-        expect(page.locator("#estimate")).to_contain_text("8 frames")
-        page.fill("#session-name", "b1")
-        page.click("#start")
-        give_token(page, up.token)
+        start_capture(page, up.token, "tiny-8", 8, "b1")
         expect(page.locator("#session-state")).to_have_text("finished: success", timeout=120_000)
         expect(page.locator("#frames img")).to_have_count(8)
         page.screenshot(path=str(artifacts_dir / "capture.png"), full_page=True)
 
-        page.goto("/#/jobs")
-        expect(page.locator("#job-capture option[value=b1]")).to_have_count(1)
-        page.select_option("#job-capture", "b1")
-        page.fill("#job-object", "b1")
-        page.fill("#job-params", json.dumps(TINY))
-        page.click("#submit-job")
+        submit_job(page, "b1", "b1", json.dumps(TINY))
         expect(page.locator("#job-state")).to_have_text("succeeded", timeout=180_000)
         expect(page.locator("#chart-ranks")).to_be_visible()
         page.screenshot(path=str(artifacts_dir / "jobs.png"), full_page=True)

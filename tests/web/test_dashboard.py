@@ -50,18 +50,34 @@ def give_token(page, token):
     expect(dialog).to_be_hidden()
 
 
+def start_capture(page, token, plan: str, n_frames: int, name: str) -> None:
+    """Start a session from the capture view; its first action asks for the token."""
+    page.goto("/#/capture")
+    page.select_option("#plan", plan)
+    expect(page.locator("#estimate")).to_contain_text(f"{n_frames} frames")
+    page.fill("#session-name", name)
+    page.click("#start")
+    give_token(page, token)
+
+
+def submit_job(page, capture: str, obj: str, params: str | None = None) -> None:
+    """Submit a processing job from the jobs view (the browser session keeps the token)."""
+    page.goto("/#/jobs")
+    expect(page.locator(f"#job-capture option[value={capture}]")).to_have_count(1)
+    page.select_option("#job-capture", capture)
+    page.fill("#job-object", obj)
+    if params is not None:
+        page.fill("#job-params", params)
+    page.click("#submit-job")
+
+
 def test_whole_flow_capture_process_object_render(page, stack, artifacts_dir):
     page.goto("/#/rig")
     expect(page.locator("#servo-table tbody tr")).to_have_count(4)
     expect(page.locator("#services li[data-service=rig]")).to_have_class(re.compile("up"))
     page.screenshot(path=str(artifacts_dir / "rig.png"), full_page=True)
 
-    page.goto("/#/capture")
-    page.select_option("#plan", "tiny-6")
-    expect(page.locator("#estimate")).to_contain_text("6 frames")
-    page.fill("#session-name", "flow1")
-    page.click("#start")
-    give_token(page, stack.token)  # first action asks for the token
+    start_capture(page, stack.token, "tiny-6", 6, "flow1")
     expect(page.locator("#session-state")).to_contain_text("running")
     expect(page.locator("#session-state")).to_have_text("finished: success", timeout=30_000)
     expect(page.locator("#progress-text")).to_contain_text("Frame 6 of 6")
@@ -69,11 +85,7 @@ def test_whole_flow_capture_process_object_render(page, stack, artifacts_dir):
     expect(page.locator("#latest-img")).to_be_visible()
     page.screenshot(path=str(artifacts_dir / "capture.png"), full_page=True)
 
-    page.goto("/#/jobs")
-    expect(page.locator("#job-capture option[value=flow1]")).to_have_count(1)
-    page.select_option("#job-capture", "flow1")
-    page.fill("#job-object", "can1")
-    page.click("#submit-job")  # the token is kept for the browser session: no prompt this time
+    submit_job(page, "flow1", "can1")  # the token is kept for the browser session: no prompt this time
     expect(page.locator("#job-state")).to_have_text("succeeded", timeout=30_000)
     expect(page.locator("#chart-residuals")).to_be_visible()
     expect(page.locator("#chart-ranks")).to_be_visible()
