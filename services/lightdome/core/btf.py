@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .conventions import normalize
+
 DEFAULT_EXPONENTS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
 DEFAULT_CLAMP = 40.0
 DEFAULT_TOLERANCE = 0.01
@@ -47,19 +49,23 @@ def phong_terms(dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.maximum(nl, 0.0), np.maximum(rv, 0.0)
 
 
+def phong_factors_from_cosines(nl, nv, lv) -> tuple[np.ndarray, np.ndarray]:
+    """(max(n·l, 0), max(r·v, 0)) from the cosines n·l, n·v and l·v (r = l mirrored about n, so
+    r·v = 2(n·l)(n·v) − l·v): the one Phong formula of the pipeline's fit, the store reader and the
+    renderer."""
+    nl = np.asarray(nl, np.float64)
+    return np.maximum(nl, 0.0), np.maximum(2.0 * nl * nv - lv, 0.0)
+
+
 def texel_phong_factors(position: np.ndarray, normal: np.ndarray, camera: np.ndarray,
                         lamp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(max(n·l, 0), max(r·v, 0)) at texels with ``position`` and unit ``normal`` (..., 3) for a camera and
     a point lamp at ``camera``, ``lamp`` (..., 3) in the same (object) frame; r = l mirrored about n.
     The Phong factors of stores with ``attrs.phong_normals == "texel"``."""
-    def unit(a):
-        return a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
-
-    v = unit(np.asarray(camera, np.float64) - position)
-    l = unit(np.asarray(lamp, np.float64) - position)  # noqa: E741
-    nl = np.sum(normal * l, axis=-1)
-    nv = np.sum(normal * v, axis=-1)
-    return np.maximum(nl, 0.0), np.maximum(2.0 * nl * nv - np.sum(l * v, axis=-1), 0.0)
+    v = normalize(np.asarray(camera, np.float64) - position)
+    l = normalize(np.asarray(lamp, np.float64) - position)  # noqa: E741
+    dot = lambda a, b: np.einsum("...i,...i->...", a, b)  # noqa: E731
+    return phong_factors_from_cosines(dot(normal, l), dot(normal, v), dot(l, v))
 
 
 def phong_eval(kd: np.ndarray, ks: np.ndarray, p: float, dirs: np.ndarray,
@@ -172,15 +178,15 @@ def fit_phong_batch(Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray, rvt: np.nda
         # the specular term is only identifiable if some samples lie near the highlight and the two
         # regressors are not collinear; otherwise (or if a coefficient comes out negative) fit one term
         ok = (det > 1e-6 * np.maximum(saa * sbb, 1e-30)) & (sbb > 1e-6 * np.maximum(saa, 1e-30))
-        safe = np.where(ok, det, 1.0)[..., None]
-        kd = (sbb[..., None] * say - sab[..., None] * sby) / safe
-        ks = (saa[..., None] * sby - sab[..., None] * say) / safe
         kd_only = say / np.where(saa > 1e-12, saa, 1.0)[..., None] * (saa > 1e-12)[..., None]
-        ks_only = sby / np.where(sbb > 1e-12, sbb, 1.0)[..., None] * (sbb > 1e-12)[..., None]
         ok &= rv_seen ** p > 0
         if ks_per == "patch":
             kd, ks = _shared_ks(saa, sab, sbb, say, sby, ok, kd_only, max_value)
         else:
+            safe = np.where(ok, det, 1.0)[..., None]
+            kd = (sbb[..., None] * say - sab[..., None] * sby) / safe
+            ks = (saa[..., None] * sby - sab[..., None] * say) / safe
+            ks_only = sby / np.where(sbb > 1e-12, sbb, 1.0)[..., None] * (sbb > 1e-12)[..., None]
             two = ok[..., None] & (kd >= 0) & (ks >= 0) & (ks <= max_value)
             use_ks_only = ~two & (kd < 0) & ok[..., None] & (ks_only > 0) & (ks_only <= max_value)
             kd = np.where(two, kd, np.where(use_ks_only, 0.0, kd_only))
@@ -405,21 +411,27 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     return out
 
 
-def reconstruct(kd, ks, p, dirs, basis, coeffs, mean=None) -> np.ndarray:
+def reconstruct(kd, ks, p, dirs, basis, coeffs, mean=None, terms=None) -> np.ndarray:
     """Texture(s) of a patch: Phong + mean + Σ_k coeffs·basis.
 
     ``kd``, ``ks`` (..., C) texel maps (any texel shape), ``dirs`` (4,) or (M, 4), ``basis`` (K, ...same
-    as kd), ``coeffs`` (K,) or (M, K). Returns the texture(s) in 8-bit units (float, not clipped).
+    as kd), ``coeffs`` (K,) or (M, K). ``terms``: per-texel Phong factors (nl, rv), each (M, ...texel
+    shape) (stores with per-texel normals), instead of the patch's from ``dirs``. Returns the texture(s)
+    in 8-bit units (float, not clipped).
     """
     dirs = np.asarray(dirs, dtype=np.float64)
     single = dirs.ndim == 1
     dirs2 = dirs[None] if single else dirs
     coeffs2 = np.atleast_2d(np.asarray(coeffs, dtype=np.float64))
-    nl, rv = phong_terms(dirs2)
     kd = np.asarray(kd, np.float64)
     ks = np.asarray(ks, np.float64)
-    extra = (slice(None),) + (None,) * kd.ndim
-    out = nl[extra] * kd[None] + (rv ** p)[extra] * ks[None]
+    if terms is None:
+        nl, rv = phong_terms(dirs2)
+        extra = (slice(None),) + (None,) * kd.ndim
+        nl, rv = nl[extra], rv[extra]
+    else:
+        nl, rv = (np.asarray(t, np.float64)[..., None] for t in terms)
+    out = nl * kd[None] + (rv ** p) * ks[None]
     basis = np.asarray(basis, np.float64)
     if basis.shape[0]:
         out = out + np.tensordot(coeffs2[:, :basis.shape[0]], basis, axes=(1, 0))

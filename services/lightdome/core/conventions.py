@@ -98,7 +98,10 @@ def camera_position(camera_distance_mm: float) -> np.ndarray:
 
 def normalize(v: np.ndarray, axis: int = -1, eps: float = 1e-12) -> np.ndarray:
     v = np.asarray(v, dtype=float)
-    n = np.linalg.norm(v, axis=axis, keepdims=True)
+    if axis in (-1, v.ndim - 1):  # the usual case, (..., 3) vectors: einsum is several times np.linalg.norm
+        n = np.sqrt(np.einsum("...i,...i->...", v, v))[..., None]
+    else:
+        n = np.linalg.norm(v, axis=axis, keepdims=True)
     return v / np.maximum(n, eps)
 
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lightdome.core import interp, shading
+from lightdome.core.btf import phong_factors_from_cosines
 from lightdome.core.camera import PinholeCamera
 from lightdome.core.conventions import normalize
 from lightdome.core.deform import deform_points
@@ -106,7 +107,7 @@ def _texel_normals(data: BTFData, geo: _Geometry, vis: np.ndarray, flipped: np.n
         vn1 = np.einsum("pij,pstj->psti", cof, data.texel_vn[vis])
         vn2 = data.texel_points_of(vertex_normals(geo.verts, data.faces), vis)
         n = np.einsum("pstij,pstj->psti", shading.minimal_rotation(vn1, vn2), n)
-        n = _unit(n)  # the stored normals are unit already; deformed ones need it
+        n = normalize(n)  # the stored normals are unit already; deformed ones need it
     if flipped.any():
         n = np.where(flipped[:, None, None, None], -n, n)
     return n
@@ -117,22 +118,17 @@ def _pixel_phong(n: np.ndarray, x: np.ndarray, kd: np.ndarray, ks: np.ndarray, p
     """Phong (N, 3) at surface points ``x`` (N, 3) with unit normals ``n``, texture maps ``kd``, ``ks``
     (N, 3) and exponents ``pe`` (N,) already sampled at the pixels: the store's per-texel Phong
     (docs/stores.md), evaluated where the pixel's ray meets the surface."""
-    v = _unit(cam_pos[None] - x)
+    v = normalize(cam_pos[None] - x)
     if light.position is not None:
-        l = _unit(np.asarray(light.position, float)[None] - x)  # noqa: E741
+        l = normalize(np.asarray(light.position, float)[None] - x)  # noqa: E741
     else:
         l = np.broadcast_to(normalize(np.asarray(light.direction, float)), x.shape)  # noqa: E741
-    nl = _dot(n, l)
-    rv = 2.0 * nl * _dot(n, v) - _dot(l, v)
-    return np.maximum(nl, 0.0)[:, None] * kd + (np.maximum(rv, 0.0) ** pe)[:, None] * ks
+    nl, rv = phong_factors_from_cosines(_dot(n, l), _dot(n, v), _dot(l, v))
+    return nl[:, None] * kd + (rv ** pe)[:, None] * ks
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("...i,...i->...", a, b)
-
-
-def _unit(a: np.ndarray) -> np.ndarray:
-    return a / np.sqrt(np.maximum(_dot(a, a), 1e-24))[..., None]
 
 
 def _shadow_mask(scene, points: np.ndarray, normals: np.ndarray, lights, eps: float) -> np.ndarray:
@@ -326,7 +322,7 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
                                    axis=-1).reshape(Pv * S * S, -1)
         sampled = np.einsum("nt,ntc->nc", wts, per_texel[tap])
         kd_px, ks_px = sampled[:, 3 * L:3 * L + 3], sampled[:, 3 * L + 3:3 * L + 6]
-        n_px = _unit(sampled[:, 3 * L + 6:])
+        n_px = normalize(sampled[:, 3 * L + 6:])
         pe_px = data.p_exp[p]
         for k, light in enumerate(lights):
             val = sampled[:, 3 * k:3 * k + 3] + _pixel_phong(n_px, x_def, kd_px, ks_px, pe_px, light, cam.position)

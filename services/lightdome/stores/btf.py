@@ -232,20 +232,15 @@ class BTFStore:
         basis = np.asarray(g["pca/basis"][p, :k], dtype=np.float64)
         dirs = np.asarray(g["samples/dirs"][p, m])
         coeffs = np.asarray(g["pca/coeffs"][p, m, :k])
-        if self.attrs.get("phong_normals") != "texel":
-            return _reconstruct(kd, ks, pe, dirs, basis, coeffs, mean)
-        # Phong with each texel's own normal and directions to the sample's camera and lamp (docs/stores.md)
-        pos = np.asarray(g["patches/texel_position"][p], np.float64)  # (S, S, 3)
-        nrm = np.asarray(g["patches/texel_normal"][p], np.float64)
-        cam = np.asarray(g["samples/camera_position"][m], np.float64)
-        lamp = np.asarray(g["samples/lamp_position"][m], np.float64)
-        single = cam.ndim == 1
-        cam, lamp = np.atleast_2d(cam), np.atleast_2d(lamp)
-        nl, rv = texel_phong_factors(pos[None], nrm[None], cam[:, None, None], lamp[:, None, None])
-        out = nl[..., None] * kd[None] + (rv ** pe)[..., None] * ks[None] + mean[None]
-        if k:
-            out = out + np.tensordot(np.atleast_2d(coeffs), basis, axes=(1, 0))
-        return out[0] if single else out
+        terms = None
+        if self.attrs.get("phong_normals") == "texel":
+            # each texel's own normal and directions to the sample's camera and lamp (docs/stores.md)
+            pos = np.asarray(g["patches/texel_position"][p], np.float64)  # (S, S, 3)
+            nrm = np.asarray(g["patches/texel_normal"][p], np.float64)
+            cam = np.atleast_2d(np.asarray(g["samples/camera_position"][m], np.float64))
+            lamp = np.atleast_2d(np.asarray(g["samples/lamp_position"][m], np.float64))
+            terms = texel_phong_factors(pos[None], nrm[None], cam[:, None, None], lamp[:, None, None])
+        return _reconstruct(kd, ks, pe, dirs, basis, coeffs, mean, terms)
 
     def blocks_done(self) -> np.ndarray:
         return self._a("blocks/done") if self.has("blocks/done") else np.zeros(0, bool)
