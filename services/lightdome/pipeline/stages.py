@@ -279,20 +279,26 @@ def backdrop_of(plate: np.ndarray, threshold: float) -> np.ndarray:
     return out
 
 
+def _plate(cap: CaptureStore, lam: float, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """The plate for lamp angle ``lam`` and its backdrop (:func:`backdrop_of`), read and computed once
+    per capture object."""
+    cache = cap.__dict__.setdefault("_plate_cache", {})
+    key = (float(lam), float(threshold))
+    if key not in cache:
+        plate = cap.background_for(lam)
+        cache[key] = (plate, backdrop_of(plate, threshold))
+    return cache[key]
+
+
 def _plate_platform(cap: CaptureStore, lam: float, threshold: float, cam: PinholeCamera) -> np.ndarray:
     """Pixels (H, W) where the plate for lamp angle ``lam`` differs from its backdrop (the platform at
-    rest), dilated by a few pixels; computed once per plate."""
+    rest), dilated by a few pixels."""
     import cv2
 
-    cache = cap.__dict__.setdefault("_plate_platform_cache", {})
-    key = (float(lam), float(threshold))
-    if key in cache:
-        return cache[key]
-    plate = cap.background_for(lam)
-    m = (_max_channel_absdiff(plate, backdrop_of(plate, threshold)) > threshold).astype(np.uint8)
+    plate, backdrop = _plate(cap, lam, threshold)
+    m = (_max_channel_absdiff(plate, backdrop) > threshold).astype(np.uint8)
     r = max(2, cam.width // 160)
-    cache[key] = cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
-    return cache[key]
+    return cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
 
 
 def true_masks_for(capture_url: str, cap: CaptureStore, frames: np.ndarray) -> np.ndarray | None:
@@ -329,13 +335,8 @@ def silhouettes(spec: dict, progress: Progress = _noop) -> dict:
     N = cap.n_frames
     cam = camera_of(cap)
     masks = np.zeros((N, cam.height, cam.width), bool)
-    plates: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # by λ: the plate and its backdrop, read once
     for i, image in enumerate(_frames(cap)):
-        lam = float(poses[i, 3])
-        if lam not in plates:
-            plate = cap.background_for(lam)
-            plates[lam] = (plate, backdrop_of(plate, params["silhouette_threshold"]))
-        plate, backdrop = plates[lam]
+        plate, backdrop = _plate(cap, poses[i, 3], params["silhouette_threshold"])
         masks[i] = silhouette_mask(image, plate, params["silhouette_threshold"], params["morphology_px"], backdrop)
         if i % 8 == 7:
             progress("silhouettes", (i + 1) / N, f"frame {i + 1}/{N}")
@@ -670,23 +671,28 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
     masks = np.asarray(store.group["silhouettes/masks"][...])
     extent = float(np.linalg.norm(hv.max(0) - hv.min(0)))
     voxel = extent / 40.0
-    # silhouette subset for scoring/refinement: spread over the capture, half resolution
-    sub = np.linspace(0, len(poses) - 1, min(8, len(poses))).round().astype(int)
-    step = max(1, int(round(cam.width / 160)))  # score silhouettes at about 160 px wide: fast, precise enough
-    target = masks[sub][:, ::step, ::step]
-    # Where a frame's plate shows the platform at rest, the silhouette cannot tell the object from the
-    # platform (a dark object part over the rest-platform's image looks like the plate): leave those pixels
-    # out of the score, or the refinement follows the silhouette's bite out of the object's bottom.
-    reliable = np.stack([~_plate_platform(cap, poses[i, 3], params["silhouette_threshold"], cam)[::step, ::step]
-                         for i in sub])
-
     scan_scene = _raycast_scene(sv, sf)
     origin, dirs = cam.pixel_rays()
-    rays = (origin, np.ascontiguousarray(dirs[::step, ::step]))
 
-    def score(Tm):
-        rm = render_masks_moved(scan_scene, Tm, cam, poses[sub], step, rays)
-        return float(np.mean([iou(rm[i] & reliable[i], target[i] & reliable[i]) for i in range(len(sub))]))
+    def silhouette_score(n_frames: int, step: int):
+        """IoU of the moved scan's masks with the silhouettes of ``n_frames`` frames spread over the capture,
+        every ``step``-th pixel. Where a frame's plate shows the platform at rest the silhouette cannot
+        tell the object from the platform (a dark object part over the rest-platform's image looks like the
+        plate): those pixels are left out, or the refinement follows the silhouette's bite out of the
+        object's bottom."""
+        sub = np.linspace(0, len(poses) - 1, min(n_frames, len(poses))).round().astype(int)
+        target = masks[sub][:, ::step, ::step]
+        reliable = np.stack([~_plate_platform(cap, poses[i, 3], params["silhouette_threshold"], cam)[::step, ::step]
+                             for i in sub])
+        rays = (origin, np.ascontiguousarray(dirs[::step, ::step]))
+
+        def score(Tm):
+            rm = render_masks_moved(scan_scene, Tm, cam, poses[sub], step, rays)
+            return float(np.mean([iou(rm[i] & reliable[i], target[i] & reliable[i]) for i in range(len(sub))]))
+        return score
+
+    step = max(1, int(round(cam.width / 160)))  # score silhouettes at about 160 px wide: fast, precise enough
+    score = silhouette_score(8, step)
 
     progress("align", 0.1, "global registration")
     candidates = register_scan(scan, hv, hf, voxel, params["seed"], score=score)
@@ -718,25 +724,15 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
             best = (iou_r, Tr, fit_, rmse_)
     refined_iou, T, fitness, rmse = best
     if params["refine_silhouettes"] and FINE_REFINE_FEV:
-        # a last, finer pass on the winner: twice the frames at twice the resolution, smaller steps (the
-        # coarse score at ~160 px wide moves the mesh in steps of a third of a millimetre at best)
-        fstep = max(1, step // 2)
-        fsub = np.linspace(0, len(poses) - 1, min(FINE_REFINE_FRAMES, len(poses))).round().astype(int)
-        ftarget = masks[fsub][:, ::fstep, ::fstep]
-        freliable = np.stack([~_plate_platform(cap, poses[i, 3], params["silhouette_threshold"], cam)[::fstep, ::fstep]
-                              for i in fsub])
-        frays = (origin, np.ascontiguousarray(dirs[::fstep, ::fstep]))
-
-        def fine_score(Tm):
-            rm = render_masks_moved(scan_scene, Tm, cam, poses[fsub], fstep, frays)
-            return float(np.mean([iou(rm[i] & freliable[i], ftarget[i] & freliable[i]) for i in range(len(fsub))]))
-
+        # a last, finer pass on the winner at twice the resolution, smaller steps (the coarse score at
+        # ~160 px wide moves the mesh in steps of a third of a millimetre at best)
+        fine_score = silhouette_score(FINE_REFINE_FRAMES, max(1, step // 2))
         before = fine_score(T)
         Tf, after = refine_on_silhouettes(T, fine_score, _transform(T, sv).mean(0), voxel / 2, FINE_REFINE_FEV)
         if after > before:
             T = Tf
     # full-capture reprojection IoU
-    allm = render_masks_moved(scan_scene, T, cam, poses, step, rays)
+    allm = render_masks_moved(scan_scene, T, cam, poses, step, (origin, np.ascontiguousarray(dirs[::step, ::step])))
     full = masks[:, ::step, ::step]
     reproj_iou = float(np.mean([iou(allm[i], full[i]) for i in range(len(poses))]))
     figures = {"icp_fitness": fitness, "icp_rmse_mm": rmse, "reprojection_iou": reproj_iou,
@@ -952,6 +948,8 @@ def make_patches(spec: dict, progress: Progress = _noop) -> dict:
 
 # ---- 5+6. one block: extraction, fit and compression ------------------------------------------------------
 FIT_BATCH_ELEMENTS = 250_000  # observations (samples × texels × channels) fitted together
+
+
 def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear samples (N,3) of ``image`` (H,W,3) at pixel coordinates uv (N,2) (centres at integers).
 
@@ -1018,7 +1016,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
         ldir = normalize(L_o - x)
         nv = np.sum(n * vdir, 1)
         nl = np.sum(n * ldir, 1)
-        f_nl, f_rv = btfmath.texel_phong_factors(x, n, c_o, L_o)  # the store's documented formula
+        f_nl, f_rv = btfmath.phong_factors_from_cosines(nl, nv, np.sum(ldir * vdir, 1))  # docs/stores.md
         tnl[:, m] = f_nl.reshape(Pb, T)
         trv[:, m] = f_rv.reshape(Pb, T)
         # local directions of the whole patch (at its centre)
