@@ -182,9 +182,9 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     v = np.asarray(vertices, float)
     f = np.asarray(faces, np.int64)
     fn = face_normals(v, f, normalize=False)
-    out = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(out, f[:, k], fn)
+    corner = f.ravel()  # every face's normal goes to its three corners (bincount: ~10× np.add.at)
+    out = np.stack([np.bincount(corner, weights=np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)],
+                   axis=1)
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-30)
 
 

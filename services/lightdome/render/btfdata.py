@@ -56,25 +56,47 @@ class BTFData:
     bbox: tuple[np.ndarray, np.ndarray] = field(init=False)
     face_normals: np.ndarray = field(init=False)  # (F, 3) unit normals of the undeformed mesh
     texel_phong: bool = field(init=False)  # attrs.phong_normals == "texel": Phong per texel normal
-    texel_vn: np.ndarray | None = field(init=False, default=None)  # rest vertex normals at texels
+    texel_record: np.ndarray = field(init=False)  # (P, S², 12 + 3K) float32: kd, ks, n, mean, E_k per texel
+    vertex_normal: np.ndarray = field(init=False)  # (V, 3) unit vertex normals of the rest mesh
     rest_texel_points: np.ndarray = field(init=False)  # (P, S, S, 3) texel positions on the rest mesh
     mean_nonzero: bool = field(init=False)  # pca/mean is zero in uncentred stores: skip adding it
+    _grid_operator: object = field(init=False, default=None)  # scipy.sparse (3P, V), see grid_fits
     _delaunay: interp.DelaunayCache | None = field(init=False, default=None)
     _lock: threading.Lock = field(init=False, default_factory=threading.Lock)
 
     def __post_init__(self):
+        # the compiled per-pixel pass (render.kernels) reads these layouts; make them so once
+        self.kd, self.ks, self.mean, self.basis = (np.ascontiguousarray(a, np.float32)
+                                                   for a in (self.kd, self.ks, self.mean, self.basis))
+        self.texel_normal = np.ascontiguousarray(self.texel_normal, np.float64)
+        self.texel_ok = np.ascontiguousarray(self.texel_ok, bool)
+        self.p_exp = np.ascontiguousarray(self.p_exp, np.float64)
+        self.faces = np.ascontiguousarray(self.faces, np.int64)
+        self.vertices = np.ascontiguousarray(self.vertices, np.float64)
+        self.face_patch = np.ascontiguousarray(self.face_patch, np.int64)
+        self.coeffs = np.ascontiguousarray(self.coeffs, np.float32)
+        self.valid = np.ascontiguousarray(self.valid, bool)
+        # one contiguous row per texel with everything the per-pixel pass samples (render.kernels): kd, ks,
+        # the texel normal, the mean and the eigen-textures up to the largest rank, 3 channels each
+        P, S = self.kd.shape[:2]
+        K = int(self.rank.max()) if self.rank.size else 0
+        self.basis = np.ascontiguousarray(self.basis[:, :K])  # the rest is padding
+        rec = np.empty((P, S, S, 12 + 3 * K), np.float32)
+        rec[..., 0:3], rec[..., 3:6], rec[..., 6:9], rec[..., 9:12] = self.kd, self.ks, self.texel_normal, self.mean
+        rec[..., 12:] = self.basis.transpose(0, 2, 3, 1, 4).reshape(P, S, S, 3 * K)
+        self.texel_record = rec.reshape(P, S * S, -1)
         self.embedded = interp.embed(self.dirs)
         pos = self.rest_texel_points = self.texel_points(self.vertices)
         self.mean_nonzero = bool(np.any(self.mean))
         self.grid_o, self.grid_du, self.grid_dv = shading.fit_patch_grids(pos, self.texel_ok)
         self.grid_G = shading.grid_inverse(self.grid_du, self.grid_dv)
+        self._grid_operator = self._grid_fit_operator()
         self.bbox = reference_bbox(self.vertices)
         self.face_normals = face_normals(self.vertices, self.faces)
         self.texel_phong = self.attrs.get("phong_normals") == "texel"
-        if self.texel_phong:
-            from lightdome.core.deform import vertex_normals
+        from lightdome.core.deform import vertex_normals
 
-            self.texel_vn = self.texel_points(vertex_normals(self.vertices, self.faces))
+        self.vertex_normal = vertex_normals(self.vertices, self.faces)
 
     # ---- sizes ----------------------------------------------------------------------------------------
     @property
@@ -107,6 +129,40 @@ class BTFData:
         f = np.where(ok, self.texel_face[patches], 0)
         out = np.einsum("pstj,pstjk->pstk", self.texel_bary[patches], per_vertex[self.faces[f]])
         return np.where(ok[..., None], out, 0.0)
+
+    def _grid_fit_operator(self):
+        """Sparse (3P, V) operator G with ``G @ vertices`` = the rows (o, du, dv) of every patch's grid fit
+        (:func:`lightdome.core.shading.fit_patch_grids`) of the texel centres on the mesh with those
+        vertices. The fit is linear in the texel centres and they are linear in the vertices, so a
+        deformed render's grids are one sparse product (2 ms) instead of interpolating every texel and
+        solving the fits again (55 ms on the can)."""
+        from scipy.sparse import csr_matrix
+
+        P, S = self.texel_ok.shape[:2]
+        T = S * S
+        ii, jj = np.meshgrid(np.arange(S, dtype=float), np.arange(S, dtype=float), indexing="ij")
+        A = np.stack([np.ones(T), ii.ravel(), jj.ravel()], axis=1)  # (T, 3)
+        W = self.texel_ok.reshape(P, T).astype(np.float64)
+        AtWA = np.einsum("pt,ta,tb->pab", W, A, A)
+        good = W.sum(axis=1) >= 3
+        AtWA[~good] = np.eye(3)
+        # the fit's coefficients for every texel: (AᵀWA + εI)⁻¹ Aᵀ W, as fit_patch_grids solves it
+        C = np.linalg.solve(AtWA + 1e-9 * np.eye(3), np.broadcast_to(A.T, (P, 3, T)) * W[:, None, :])
+        C[~good] = 0.0
+        f = np.where(self.texel_ok, self.texel_face, 0).reshape(P, T)
+        corners = self.faces[f]  # (P, T, 3) vertices of each texel's face
+        bary = self.texel_bary.reshape(P, T, 3)
+        rows = (np.arange(P)[:, None, None, None] * 3 + np.arange(3)[None, :, None, None])  # (P, 3, 1, 1)
+        vals = C[:, :, :, None] * bary[:, None, :, :]  # (P, 3, T, 3)
+        cols = np.broadcast_to(corners[:, None], vals.shape)
+        rows = np.broadcast_to(rows, vals.shape)
+        keep = vals != 0
+        return csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(3 * P, len(self.vertices)))
+
+    def grid_fits(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(o, du, dv) (P, 3) each: the patch grid fits on the mesh with these (deformed) vertices."""
+        g = (self._grid_operator @ vertices).reshape(-1, 3, 3)
+        return g[:, 0], g[:, 1], g[:, 2]
 
     def centre_points(self, per_vertex: np.ndarray) -> np.ndarray:
         corners = per_vertex[self.faces[self.centre_face]]  # (P, 3, 3)
@@ -242,6 +298,7 @@ class StoreCache:
     def __init__(self, stores_dir: str | Path):
         self.root = Path(stores_dir)
         self._data: dict[str, tuple[float, BTFData]] = {}
+        self._attrs: dict[str, tuple[tuple[int, int], dict]] = {}
         self._lock = threading.Lock()
 
     def path(self, object_id: str) -> Path:
@@ -252,6 +309,22 @@ class StoreCache:
             return []
         return sorted(p.name.removesuffix(".zarr") for p in self.root.glob("*.zarr")
                       if (p / "zarr.json").exists())
+
+    def attrs(self, object_id: str) -> dict:
+        """The store's attributes, re-read only when its ``zarr.json`` changes (every render checks the
+        status; opening the store each time cost a few milliseconds). Raises FileNotFoundError or
+        NotABTFStore."""
+        path = self.path(object_id)
+        st = (path / "zarr.json").stat()  # FileNotFoundError: unknown object
+        key = (st.st_mtime_ns, st.st_size)
+        with self._lock:
+            hit = self._attrs.get(object_id)
+            if hit is not None and hit[0] == key:
+                return hit[1]
+        attrs = BTFStore.open(str(path)).attrs
+        with self._lock:
+            self._attrs[object_id] = (key, attrs)
+        return attrs
 
     def get(self, object_id: str) -> BTFData:
         """Loaded store; raises FileNotFoundError (unknown id) or NotABTFStore."""

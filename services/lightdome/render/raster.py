@@ -31,7 +31,16 @@ def _no_msaa_renderer_class():
     import pyrender.renderer as prr
 
     class NoMSAARenderer(prr.Renderer):
-        """pyrender's Renderer with single-sample framebuffers (exact face indices)."""
+        """pyrender's Renderer with single-sample framebuffers (exact face indices), reading back the
+        colour buffer alone: no blit to a second framebuffer and no depth read-back and linearisation,
+        which the visibility buffer does not need (together a third of the rasterisation's time)."""
+
+        def _read_main_framebuffer(self, scene, flags):
+            width, height = self._main_fb_dims
+            prr.glBindFramebuffer(prr.GL_READ_FRAMEBUFFER, self._main_fb_ms)
+            buf = prr.glReadPixels(0, 0, width, height, prr.GL_RGBA, prr.GL_UNSIGNED_BYTE)
+            # bottom row first (OpenGL's convention); visible_faces flips it
+            return np.frombuffer(buf, dtype=np.uint8).reshape(height, width, 4), None
 
         def _configure_main_framebuffer(self):
             real = prr.glRenderbufferStorageMultisample
@@ -67,7 +76,7 @@ def encode_ids(n: int) -> np.ndarray:
 
 
 def decode_ids(rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 3) uint8 → (H, W) int64 face index, -1 for background."""
+    """(H, W, 3 or 4) uint8 → (H, W) int64 face index, -1 for background (rows as stored)."""
     c = rgb.astype(np.int64)
     return ((c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]) - 1
 
@@ -133,8 +142,10 @@ class Rasterizer:
                     p.delete()
         return mesh, key is None
 
-    def _gl_face_ids(self, vertices: np.ndarray, faces: np.ndarray, cam: PinholeCamera,
-                     znear: float, zfar: float, key) -> tuple[np.ndarray, np.ndarray]:
+    def _gl_visible_faces(self, vertices: np.ndarray, faces: np.ndarray, cam: PinholeCamera,
+                          znear: float, zfar: float, key) -> tuple[np.ndarray, np.ndarray]:
+        from .kernels import visible_faces
+
         self._gl_setup(cam.width, cam.height)
         pr = self._pyrender
         mesh, one_off = self._gl_mesh(vertices, faces, key)
@@ -144,19 +155,28 @@ class Rasterizer:
         yfov = 2.0 * np.arctan(0.5 * cam.height / cam.fy)
         gl_cam = pr.PerspectiveCamera(yfov=yfov, aspectRatio=cam.width / cam.height, znear=znear, zfar=zfar)
         scene.add(gl_cam, pose=gl_camera_pose(cam))
-        color, depth = self._renderer.render(scene, flags=pr.RenderFlags.FLAT)
+        rgba, _ = self._renderer.render(scene, flags=pr.RenderFlags.FLAT)
         if one_off:  # free the GPU buffers of a deformed mesh used once
             for p in mesh.primitives:
                 p.delete()
-        return decode_ids(color), depth
+        return visible_faces(rgba)
 
-    def face_ids(self, vertices: np.ndarray, faces: np.ndarray, cam: PinholeCamera,
-                 znear: float, zfar: float, key=None) -> tuple[np.ndarray, np.ndarray]:
-        """(H, W) face index per pixel (-1: background) and the linear depth (0: background).
+    def visible_faces(self, vertices: np.ndarray, faces: np.ndarray, cam: PinholeCamera,
+                      znear: float, zfar: float, key=None) -> tuple[np.ndarray, np.ndarray]:
+        """The object pixels, as flat indices ``row·W + col`` in increasing order (row 0 at the top), and
+        the face seen at each.
 
         ``key`` names an unchanging mesh (an undeformed store) so its buffers are uploaded once.
         """
-        return self._pool.submit(self._gl_face_ids, vertices, faces, cam, znear, zfar, key).result()
+        return self._pool.submit(self._gl_visible_faces, vertices, faces, cam, znear, zfar, key).result()
+
+    def face_ids(self, vertices: np.ndarray, faces: np.ndarray, cam: PinholeCamera,
+                 znear: float, zfar: float, key=None) -> np.ndarray:
+        """(H, W) face index per pixel, -1 for background."""
+        pix, face = self.visible_faces(vertices, faces, cam, znear, zfar, key)
+        out = np.full(cam.width * cam.height, -1, np.int64)
+        out[pix] = face
+        return out.reshape(cam.height, cam.width)
 
     def close(self):
         def _shutdown():

@@ -154,14 +154,12 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
             raise HTTPException(422, str(exc)) from exc
 
     def _open_attrs(object_id: str) -> dict:
-        from lightdome.stores.btf import BTFStore
-
         path = cache.path(object_id)
-        if not (path / "zarr.json").exists():
-            raise HTTPException(404, f"unknown object {object_id!r} (no store {path.name} in the stores "
-                                     "directory)")
         try:
-            return BTFStore.open(str(path)).attrs
+            return cache.attrs(object_id)
+        except FileNotFoundError as exc:
+            raise HTTPException(404, f"unknown object {object_id!r} (no store {path.name} in the stores "
+                                     "directory)") from exc
         except NotABTFStore as exc:
             raise HTTPException(404, f"{object_id!r} is not a BTF store: {exc}") from exc
 
