@@ -1,6 +1,7 @@
 """Benchmark of the pipeline (not a test): the paper's table and timings on the `can`.
 
     .venv/bin/python bench/bench_pipeline.py [--n-patches 1764] [--frames 72] [--out /tmp/bench-pipeline]
+        [--workers N] [--reuse] [--param KEY=JSON ...] [--store PATH]
 
 Uses the simulator's ``can`` scene and the rig's ``paper-72`` plan when they are importable
 (lightdome.sim.direct_capture, lightdome.models.plan), else the pipeline's built-in synthetic can with
@@ -104,7 +105,14 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true", help="reuse the capture of an earlier run")
     ap.add_argument("--pca-error", choices=("energy", "rms"), default="energy",
                     help="PCA stopping rule (see docs/pipeline.md)")
+    ap.add_argument("--param", action="append", default=[], metavar="KEY=JSON",
+                    help="override a pipeline parameter, e.g. --param normal_smoothing_mm=0 (repeatable)")
+    ap.add_argument("--store", help="write the BTF store here (default OUT/f<frames>/btf.zarr)")
     a = ap.parse_args()
+    overrides = {}
+    for kv in a.param:
+        key, _, val = kv.partition("=")
+        overrides[key] = json.loads(val)
     from lightdome.models.jobs import JobRequest, PipelineParams
     from lightdome.pipeline import stages
 
@@ -120,9 +128,10 @@ def main() -> None:
         cap = make_capture(out, a.frames)
         (out / "capture.json").write_text(json.dumps(cap))
     print(f"capture: {cap['source']}, {a.frames} frames, {time.perf_counter() - t0:.1f} s")
-    spec = JobRequest(capture=cap["capture"], scan=cap["scan"], out=str(out / "btf.zarr"),
-                      params=PipelineParams(n_patches=a.n_patches, block_size=a.block_size,
-                                            max_rank=min(32, a.frames), pca_error=a.pca_error)).model_dump()
+    spec = JobRequest(capture=cap["capture"], scan=cap["scan"], out=a.store or str(out / "btf.zarr"),
+                      params=PipelineParams(**{"n_patches": a.n_patches, "block_size": a.block_size,
+                                               "max_rank": min(32, a.frames), "pca_error": a.pca_error,
+                                               **overrides})).model_dump()
     t1 = time.perf_counter()
     if a.workers:
         rep = run_on_workers(spec, a.workers)

@@ -24,10 +24,10 @@ def _req(**kw) -> RenderRequest:
 def test_render_shows_the_object_and_respects_the_background(cyl, rasterizer):
     import cv2
 
-    res = render(cyl, _req(background=[0.2, 0.4, 0.6]), rasterizer)
+    res = render(cyl, _req(background=[0.2, 0.4, 0.6], options={"pixel_filter_px": 0.6}), rasterizer)
     assert res.image.shape == (SIZE, SIZE, 3) and res.image.dtype == np.float32
     assert 0.05 < res.mask.mean() < 0.6
-    # the pixel filter (σ = 0.6 px by default) blends only a few pixels around the silhouette
+    # the pixel filter (σ = 0.6 px) blends only a few pixels around the silhouette
     near = cv2.dilate(res.mask.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
     assert np.allclose(res.image[~near], [0.2, 0.4, 0.6])
     assert res.image[res.mask].mean() > 0.05
@@ -173,3 +173,33 @@ def test_texel_phong_stores_shade_each_texel_with_its_own_normal(cyl, cyl_texel,
     both = flat.mask & smooth.mask
     assert np.abs(flat.image - smooth.image)[both].max() > 0.02
     assert abs(flat.image[both].mean() - smooth.image[both].mean()) < 0.1 * flat.image[both].mean()
+
+
+def test_the_default_pixel_filter_grows_to_two_texels_in_close_ups(cyl, rasterizer):
+    from lightdome.core.camera import PinholeCamera
+    from lightdome.render.engine import (
+        PIXEL_FILTER_MAX_PX,
+        PIXEL_FILTER_MIN_PX,
+        _deformed_geometry,
+        auto_pixel_filter,
+    )
+
+    geo = _deformed_geometry(cyl, [])
+
+    def sigma(distance, size):
+        cam = PinholeCamera.look_at([0, 0, distance], [0, 0, 0], [0, 1, 0], size, size, fov_deg=22)
+        return auto_pixel_filter(cyl, geo, cam), cam
+
+    far, _ = sigma(3000, 32)
+    mid, cam = sigma(900, 96)
+    near, _ = sigma(150, 1024)
+    assert far == PIXEL_FILTER_MIN_PX  # texels smaller than pixels
+    mm_per_px = np.linalg.norm(geo.centres.mean(0) - cam.position) / cam.fy
+    assert mid == pytest.approx(2 * cyl.texel_pitch_mm / mm_per_px) and PIXEL_FILTER_MIN_PX < mid < PIXEL_FILTER_MAX_PX
+    assert near == PIXEL_FILTER_MAX_PX  # the silhouette stays sharp
+    # the default render is the explicit one with that σ
+    body = dict(camera={"position": [0, 0, 150], "fov_deg": 22, "width": 256, "height": 256})
+    auto = render(cyl, _req(**body), rasterizer).image
+    s, _ = sigma(150, 256)
+    explicit = render(cyl, _req(**body, options={"pixel_filter_px": s}), rasterizer).image
+    np.testing.assert_array_equal(auto, explicit)

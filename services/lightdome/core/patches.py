@@ -36,6 +36,39 @@ def face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     return tri.mean(axis=1), normalize(cross), area
 
 
+def smoothed_vertex_normals(vertices: np.ndarray, faces: np.ndarray, radius_mm: float = 0.0) -> np.ndarray:
+    """Unit vertex normals (V, 3): area-weighted face normals, then diffused over the mesh's edges to
+    about ``radius_mm`` (0: none).
+
+    A range scan's vertices carry its noise (the simulated scanner's 0.3 mm on 2 mm facets tilts the face
+    normals by ~10°, the vertex normals by ~5°), and Phong highlights with exponents of 30–150 are only a
+    few degrees wide: the noise turns a smooth highlight into speckle at any new view. Diffusion follows the
+    mesh's connectivity (one step averages every vertex with its neighbours), so the two sides of a thin
+    sheet do not mix as they would in a Euclidean neighbourhood; about (radius / edge length)² steps.
+    """
+    from scipy.sparse import coo_matrix, diags
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    _, fn, fa = face_geometry(v, f)
+    corner = f.ravel()
+    vn = np.stack([np.bincount(corner, weights=np.repeat(fn[:, c] * fa, 3), minlength=len(v)) for c in range(3)],
+                  axis=1)
+    if radius_mm > 0 and len(f):
+        edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        h = float(np.median(np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1)))
+        steps = int(min(np.ceil((radius_mm / max(h, 1e-9)) ** 2), 400))
+        i = np.concatenate([edges[:, 0], edges[:, 1], np.arange(len(v))])
+        j = np.concatenate([edges[:, 1], edges[:, 0], np.arange(len(v))])
+        A = coo_matrix((np.ones(len(i)), (i, j)), shape=(len(v), len(v))).tocsr()
+        A.data[:] = 1.0  # an edge shared by two faces counts once
+        W = diags(1.0 / np.maximum(np.asarray(A.sum(axis=1)).ravel(), 1.0)) @ A
+        vn = normalize(vn)
+        for _ in range(steps):
+            vn = normalize(W @ vn)
+    return normalize(vn)
+
+
 def cluster_faces(vertices: np.ndarray, faces: np.ndarray, n_patches: int, *, normal_weight: float = 0.5,
                   seed: int = 0, iterations: int = 12) -> np.ndarray:
     """Patch index (F,) for every face: k-means over centroids and (scaled) normals, deterministic.

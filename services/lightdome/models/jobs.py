@@ -35,6 +35,10 @@ class PipelineParams(BaseModel):
     refit_without_outliers: bool = Field(
         False, description="refit Phong without the entries whose residual exceeds the clamp (drops the "
                            "peaks of sharp highlights along with the outliers; off by default)")
+    normal_smoothing_mm: float = Field(
+        0.0, ge=0, le=50, description="texel normals: vertex normals diffused over the mesh to about this "
+                                      "radius, past the scan's noise (0: none, the default: on the simulated "
+                                      "can it cost 0.4 dB undeformed; see docs/pipeline.md)")
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
     exponents: list[float] = Field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64, 128],
                                    min_length=1, description="candidate Phong exponents (one chosen per patch)")

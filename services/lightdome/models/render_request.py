@@ -122,9 +122,11 @@ class RenderOptions(BaseModel):
     model_only: bool = Field(False, description="Phong alone, without the residual eigen-textures")
     patch_borders: bool = Field(False, description="debug view: draw patch borders")
     shadows: bool = Field(True, description="synthesise cast shadows for the deformed pose")
-    pixel_filter_px: float = Field(
-        0.6, ge=0.0, le=3.0, description="standard deviation (pixels) of the Gaussian pixel filter applied to "
-        "the shaded image (anti-aliasing of silhouettes and texture; 0: point samples at pixel centres)")
+    pixel_filter_px: float | None = Field(
+        None, ge=0.0, le=8.0, description="standard deviation (pixels) of the Gaussian pixel filter applied to "
+        "the shaded image (anti-aliasing of silhouettes and texture; 0: point samples at pixel centres). "
+        "Default (null): 0.6 px, or two of the store's texels where they cover more pixels (a close-up shows "
+        "the store's noise, not detail, below that scale; see docs/render.md)")
 
 
 class RenderRequest(BaseModel):

@@ -904,12 +904,8 @@ def make_patches(spec: dict, progress: Progress = _noop) -> dict:
     uvs = ans["primitive_uvs"].numpy().astype(np.float64)
     pos = ans["points"].numpy().astype(np.float64)
     bary = np.stack([1 - uvs[:, 0] - uvs[:, 1], uvs[:, 0], uvs[:, 1]], -1)
-    # smooth texel normals from area-weighted vertex normals
-    _, fn, fa = patchmath.face_geometry(v, f)
-    vn = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(vn, f[:, k], fn * fa[:, None])
-    vn = normalize(vn)
+    # smooth texel normals from area-weighted vertex normals, diffused past the scan's noise
+    vn = patchmath.smoothed_vertex_normals(v, f, params["normal_smoothing_mm"])
     tn = normalize(np.einsum("nk,nkj->nj", bary, vn[f[prim]]))
     owner = np.repeat(np.arange(P), S * S)
     inside = fp[prim] == owner

@@ -56,6 +56,7 @@ class BTFData:
     bbox: tuple[np.ndarray, np.ndarray] = field(init=False)
     face_normals: np.ndarray = field(init=False)  # (F, 3) unit normals of the undeformed mesh
     texel_phong: bool = field(init=False)  # attrs.phong_normals == "texel": Phong per texel normal
+    texel_pitch_mm: float = field(init=False)  # median texel spacing on the surface
     texel_record: np.ndarray = field(init=False)  # (P, S², 12 + 3K) float32: kd, ks, n, mean, E_k per texel
     vertex_normal: np.ndarray = field(init=False)  # (V, 3) unit vertex normals of the rest mesh
     rest_texel_points: np.ndarray = field(init=False)  # (P, S, S, 3) texel positions on the rest mesh
@@ -91,6 +92,9 @@ class BTFData:
         self.grid_o, self.grid_du, self.grid_dv = shading.fit_patch_grids(pos, self.texel_ok)
         self.grid_G = shading.grid_inverse(self.grid_du, self.grid_dv)
         self._grid_operator = self._grid_fit_operator()
+        step = np.concatenate([np.linalg.norm(self.grid_du, axis=1), np.linalg.norm(self.grid_dv, axis=1)])
+        step = step[step > 0]
+        self.texel_pitch_mm = float(np.median(step)) if step.size else 0.0
         self.bbox = reference_bbox(self.vertices)
         self.face_normals = face_normals(self.vertices, self.faces)
         self.texel_phong = self.attrs.get("phong_normals") == "texel"

@@ -62,6 +62,27 @@ class _Geometry:
     jac: np.ndarray | None = None  # (P, 3, 3) deformation Jacobian per patch (None: undeformed)
 
 
+# The default pixel filter: at least this many pixels (a pixel is a mean over its area; 0.6 anti-aliases
+# about as well as 2 × 2 supersampling, docs/render.md) ...
+PIXEL_FILTER_MIN_PX = 0.6
+# ... and at least this many of the store's texels, measured at the object's distance: closer up, a render
+# shows the store's noise rather than detail (the scan's facet-scale normal noise and the capture noise
+# that the residual carries). On the simulated can it gains 0.2 dB at 256² and 0.5 dB at 512², nothing
+# at 128² (docs/render.md).
+PIXEL_FILTER_TEXELS = 2.0
+# ... but at most this many pixels: the filter also softens the silhouette, which is as sharp as the mesh
+# whatever the texture's resolution (a coarse store's two texels can be many pixels wide)
+PIXEL_FILTER_MAX_PX = 2.0
+
+
+def auto_pixel_filter(data: BTFData, geo: _Geometry, cam: PinholeCamera) -> float:
+    """The default σ (pixels) of the pixel filter for this store and view."""
+    depth = float(np.linalg.norm(geo.centres.mean(axis=0) - cam.position))
+    mm_per_px = depth / max(cam.fy, 1e-9)
+    texels = PIXEL_FILTER_TEXELS * data.texel_pitch_mm / max(mm_per_px, 1e-9)
+    return float(np.clip(texels, PIXEL_FILTER_MIN_PX, max(PIXEL_FILTER_MAX_PX, PIXEL_FILTER_MIN_PX)))
+
+
 def _deformed_geometry(data: BTFData, ops: list[dict]) -> _Geometry:
     try:
         verts = deform_points(data.vertices, ops, *data.bbox)
@@ -258,6 +279,8 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
         border = np.any((near <= 0) | (near >= S - 1), axis=1)
         flat_image[pix[border]] = [1.0, 0.0, 0.0]
     sigma = req.options.pixel_filter_px
+    if sigma is None:
+        sigma = auto_pixel_filter(data, geo, cam)
     if sigma > 0 and not req.options.patch_borders:
         # A pixel is the mean over its area, not a point sample at its centre (the simulator's truth is
         # rendered that way): the Gaussian pixel filter anti-aliases silhouettes and texture for about a
