@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lightdome.core import interp, shading
-from lightdome.core.deform import face_normals, reference_bbox
+from lightdome.core.deform import reference_bbox
 from lightdome.stores.btf import BTFStore, NotABTFStore
 
 __all__ = ["BTFData", "StoreCache", "NotABTFStore", "load_btf"]
@@ -54,7 +54,6 @@ class BTFData:
     grid_dv: np.ndarray = field(init=False)
     grid_G: np.ndarray = field(init=False)  # (P, 2, 3)
     bbox: tuple[np.ndarray, np.ndarray] = field(init=False)
-    face_normals: np.ndarray = field(init=False)  # (F, 3) unit normals of the undeformed mesh
     texel_phong: bool = field(init=False)  # attrs.phong_normals == "texel": Phong per texel normal
     texel_pitch_mm: float = field(init=False)  # median texel spacing on the surface
     texel_record: np.ndarray = field(init=False)  # (P, S², 12 + 3K) float32: kd, ks, n, mean, E_k per texel
@@ -96,7 +95,6 @@ class BTFData:
         step = step[step > 0]
         self.texel_pitch_mm = float(np.median(step)) if step.size else 0.0
         self.bbox = reference_bbox(self.vertices)
-        self.face_normals = face_normals(self.vertices, self.faces)
         self.texel_phong = self.attrs.get("phong_normals") == "texel"
         from lightdome.core.deform import vertex_normals
 
@@ -126,13 +124,6 @@ class BTFData:
         corners = per_vertex[self.faces[f]]  # (P, S, S, 3, 3)
         out = np.einsum("pstj,pstjk->pstk", self.texel_bary, corners)
         return np.where(self.texel_ok[..., None], out, 0.0)
-
-    def texel_points_of(self, per_vertex: np.ndarray, patches: np.ndarray) -> np.ndarray:
-        """:meth:`texel_points` for some patches only: (len(patches), S, S, 3)."""
-        ok = self.texel_ok[patches]
-        f = np.where(ok, self.texel_face[patches], 0)
-        out = np.einsum("pstj,pstjk->pstk", self.texel_bary[patches], per_vertex[self.faces[f]])
-        return np.where(ok[..., None], out, 0.0)
 
     def _grid_fit_operator(self):
         """Sparse (3P, V) operator G with ``G @ vertices`` = the rows (o, du, dv) of every patch's grid fit

@@ -135,9 +135,8 @@ def _nearest_texel(data: BTFData, x: np.ndarray) -> tuple[np.ndarray, np.ndarray
     if tree is None:
         from scipy.spatial import cKDTree
 
-        pos = data.texel_points(data.vertices)
         flat = np.flatnonzero(data.texel_ok.ravel())
-        tree = (cKDTree(pos.reshape(-1, 3)[flat]), flat)
+        tree = (cKDTree(data.rest_texel_points.reshape(-1, 3)[flat]), flat)
         data._texel_tree = tree
     kd, flat = tree
     _, idx = kd.query(x)
@@ -195,12 +194,13 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     # A pixel sees the back of its patch when both its face and the patch turn away from the camera (a
     # sheet seen from behind). The store only holds the front (backfacing samples are excluded), so the
     # back shows the front's data in the mirrored frame (t, -b, -n), as a two-sided material would.
-    back = (flags & kernels.BACK) != 0
     off = (flags & kernels.OFF_GRID) != 0
-    if off.any():  # faces straddling a patch border: the nearest texel's patch instead
+    if off.any():  # faces straddling a patch border: the nearest texel's patch instead, and its side
         p_alt, ij_alt = _nearest_texel(data, x_obj[off])
         p[off], ij[off] = p_alt, ij_alt
-        back[off] = (_dot(fn2[off], d[off]) > 0) & (_dot(geo.frames[p_alt, 2], d[off]) > 0)
+        back_alt = (_dot(fn2[off], d[off]) > 0) & (_dot(geo.frames[p_alt, 2], d[off]) > 0)
+        flags[off] = (flags[off] & ~np.uint8(kernels.BACK)) | np.where(back_alt, kernels.BACK, 0).astype(np.uint8)
+    back = (flags & kernels.BACK) != 0
     timings["lookup"] = time.perf_counter() - t
 
     # ---- per visible patch and lamp: directions, Phong factors, interpolated coefficients --------------
@@ -267,7 +267,7 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     P, SS = data.n_patches, S * S
     flat_image = image.reshape(-1, 3)
     kernels.shade_pixels(
-        flat_image, pix, p, p_local, ij, x_def, bary, f, flags | np.where(back, kernels.BACK, 0).astype(np.uint8),
+        flat_image, pix, p, p_local, ij, x_def, bary, f, flags,
         S, data.texel_ok.reshape(P, SS), data.texel_record, data.p_exp,
         data.mean_nonzero and not req.options.model_only,
         np.ascontiguousarray(coef, np.float64), np.ascontiguousarray(fade), np.ascontiguousarray(nl),

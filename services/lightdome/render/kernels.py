@@ -55,6 +55,35 @@ def visible_faces(rgba):
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _unit(a0, a1, a2):
+    s = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    if s < 1e-12:
+        s = 1e-12
+    return a0 / s, a1 / s, a2 / s
+
+
+@njit(cache=True, nogil=True)
+def _cross(a0, a1, a2, b0, b1, b2):
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@njit(cache=True, nogil=True)
+def _matvec(m, p, x0, x1, x2):
+    """m[p] @ (x0, x1, x2) for a stack of 3×3 matrices m."""
+    return (m[p, 0, 0] * x0 + m[p, 0, 1] * x1 + m[p, 0, 2] * x2,
+            m[p, 1, 0] * x0 + m[p, 1, 1] * x1 + m[p, 1, 2] * x2,
+            m[p, 2, 0] * x0 + m[p, 2, 1] * x1 + m[p, 2, 2] * x2)
+
+
+@njit(cache=True, nogil=True)
+def _corner_mix(w, n, per_vertex, a, b, c):
+    """A per-vertex 3-vector interpolated with the barycentric weights w[n] over the corners a, b, c."""
+    return (w[n, 0] * per_vertex[a, 0] + w[n, 1] * per_vertex[b, 0] + w[n, 2] * per_vertex[c, 0],
+            w[n, 0] * per_vertex[a, 1] + w[n, 1] * per_vertex[b, 1] + w[n, 2] * per_vertex[c, 1],
+            w[n, 0] * per_vertex[a, 2] + w[n, 1] * per_vertex[b, 2] + w[n, 2] * per_vertex[c, 2])
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def pixel_surface(pix, face, width, cx, cy, fx, fy, R_wc, origin, verts, rest, faces, face_patch,
                   grid_G, grid_o, patch_n, S, slack):
     """Per object pixel: its ray, the hit point on its (deformed) face, the same point on the rest mesh,
@@ -91,17 +120,11 @@ def pixel_surface(pix, face, width, cx, cy, fx, fy, R_wc, origin, verts, rest, f
         # Möller–Trumbore without the inside test (the rasteriser decided the face)
         e10, e11, e12 = verts[b, 0] - verts[a, 0], verts[b, 1] - verts[a, 1], verts[b, 2] - verts[a, 2]
         e20, e21, e22 = verts[c, 0] - verts[a, 0], verts[c, 1] - verts[a, 1], verts[c, 2] - verts[a, 2]
-        p0 = d1 * e22 - d2 * e21
-        p1 = d2 * e20 - d0 * e22
-        p2 = d0 * e21 - d1 * e20
+        p0, p1, p2 = _cross(d0, d1, d2, e20, e21, e22)
         det = e10 * p0 + e11 * p1 + e12 * p2
         t0, t1, t2 = origin[0] - verts[a, 0], origin[1] - verts[a, 1], origin[2] - verts[a, 2]
-        q0 = t1 * e12 - t2 * e11
-        q1 = t2 * e10 - t0 * e12
-        q2 = t0 * e11 - t1 * e10
-        n0 = e11 * e22 - e12 * e21
-        n1 = e12 * e20 - e10 * e22
-        n2 = e10 * e21 - e11 * e20
+        q0, q1, q2 = _cross(t0, t1, t2, e10, e11, e12)
+        n0, n1, n2 = _cross(e10, e11, e12, e20, e21, e22)
         nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
         if abs(det) < 1e-20 or nn < 1e-300:
             flags[n] = NOT_FINITE
@@ -155,14 +178,6 @@ def shadow_rays(x, normal, kind, lvec, eps):
                 rays[k, n, c] = o
                 rays[k, n, 3 + c] = (lvec[k, c] - o) if kind[k] == POINT else lvec[k, c]
     return rays
-
-
-@njit(cache=True, nogil=True, error_model="numpy")
-def _unit(a0, a1, a2):
-    s = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
-    if s < 1e-12:
-        s = 1e-12
-    return a0 / s, a1 / s, a2 / s
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -223,32 +238,17 @@ def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_o
             if deformed:
                 f = face[n]
                 a, b, cc = faces[f, 0], faces[f, 1], faces[f, 2]
-                r0 = bary[n, 0] * rest_vn[a, 0] + bary[n, 1] * rest_vn[b, 0] + bary[n, 2] * rest_vn[cc, 0]
-                r1 = bary[n, 0] * rest_vn[a, 1] + bary[n, 1] * rest_vn[b, 1] + bary[n, 2] * rest_vn[cc, 1]
-                r2 = bary[n, 0] * rest_vn[a, 2] + bary[n, 1] * rest_vn[b, 2] + bary[n, 2] * rest_vn[cc, 2]
-                b0 = bary[n, 0] * def_vn[a, 0] + bary[n, 1] * def_vn[b, 0] + bary[n, 2] * def_vn[cc, 0]
-                b1 = bary[n, 0] * def_vn[a, 1] + bary[n, 1] * def_vn[b, 1] + bary[n, 2] * def_vn[cc, 1]
-                b2 = bary[n, 0] * def_vn[a, 2] + bary[n, 1] * def_vn[b, 2] + bary[n, 2] * def_vn[cc, 2]
+                r0, r1, r2 = _corner_mix(bary, n, rest_vn, a, b, cc)
+                b0, b1, b2 = _unit(*_corner_mix(bary, n, def_vn, a, b, cc))
                 # the patch's Jacobian (exact for rigid motions) on the texel and the vertex normal ...
-                a0 = cof[p, 0, 0] * tn0 + cof[p, 0, 1] * tn1 + cof[p, 0, 2] * tn2
-                a1 = cof[p, 1, 0] * tn0 + cof[p, 1, 1] * tn1 + cof[p, 1, 2] * tn2
-                a2 = cof[p, 2, 0] * tn0 + cof[p, 2, 1] * tn1 + cof[p, 2, 2] * tn2
-                v0 = cof[p, 0, 0] * r0 + cof[p, 0, 1] * r1 + cof[p, 0, 2] * r2
-                v1 = cof[p, 1, 0] * r0 + cof[p, 1, 1] * r1 + cof[p, 1, 2] * r2
-                v2 = cof[p, 2, 0] * r0 + cof[p, 2, 1] * r1 + cof[p, 2, 2] * r2
-                tn0, tn1, tn2 = _unit(a0, a1, a2)
-                v0, v1, v2 = _unit(v0, v1, v2)
-                b0, b1, b2 = _unit(b0, b1, b2)
+                tn0, tn1, tn2 = _unit(*_matvec(cof, p, tn0, tn1, tn2))
+                v0, v1, v2 = _unit(*_matvec(cof, p, r0, r1, r2))
                 # ... then the smallest rotation v → b (the change of curvature inside the patch)
-                k0, k1, k2 = v1 * b2 - v2 * b1, v2 * b0 - v0 * b2, v0 * b1 - v1 * b0
+                k0, k1, k2 = _cross(v0, v1, v2, b0, b1, b2)
                 cs = v0 * b0 + v1 * b1 + v2 * b2
                 if 1.0 + cs > 1e-9:
-                    kx0 = k1 * tn2 - k2 * tn1
-                    kx1 = k2 * tn0 - k0 * tn2
-                    kx2 = k0 * tn1 - k1 * tn0
-                    kk0 = k1 * kx2 - k2 * kx1
-                    kk1 = k2 * kx0 - k0 * kx2
-                    kk2 = k0 * kx1 - k1 * kx0
+                    kx0, kx1, kx2 = _cross(k0, k1, k2, tn0, tn1, tn2)
+                    kk0, kk1, kk2 = _cross(k0, k1, k2, kx0, kx1, kx2)
                     s = 1.0 / (1.0 + cs)
                     tn0, tn1, tn2 = tn0 + kx0 + s * kk0, tn1 + kx1 + s * kk1, tn2 + kx2 + s * kk2
             tn0, tn1, tn2 = _unit(tn0, tn1, tn2)

@@ -96,7 +96,7 @@ def shared_rasterizer() -> Rasterizer:
 
 
 class Rasterizer:
-    """Owns one pyrender OffscreenRenderer in its own thread; :meth:`face_ids` is thread-safe.
+    """Owns one pyrender OffscreenRenderer in its own thread; :meth:`visible_faces` is thread-safe.
 
     Use :func:`shared_rasterizer` rather than making several in one process.
     """
@@ -169,14 +169,6 @@ class Rasterizer:
         ``key`` names an unchanging mesh (an undeformed store) so its buffers are uploaded once.
         """
         return self._pool.submit(self._gl_visible_faces, vertices, faces, cam, znear, zfar, key).result()
-
-    def face_ids(self, vertices: np.ndarray, faces: np.ndarray, cam: PinholeCamera,
-                 znear: float, zfar: float, key=None) -> np.ndarray:
-        """(H, W) face index per pixel, -1 for background."""
-        pix, face = self.visible_faces(vertices, faces, cam, znear, zfar, key)
-        out = np.full(cam.width * cam.height, -1, np.int64)
-        out[pix] = face
-        return out.reshape(cam.height, cam.width)
 
     def close(self):
         def _shutdown():
