@@ -173,7 +173,7 @@ def test_a_block_is_compressed_as_its_patches_one_by_one():
     ks = rng.uniform(10, 60, (B, T, C))
     Y = np.stack([btf.phong_eval(kd[b], ks[b], [8.0, 32.0, 2.0, 16.0][b], dirs[b]) for b in range(B)])
     Y += rng.normal(0, 2.0, Y.shape)
-    Y[1, :5] += 90.0  # outliers in one patch: it is refitted without them, the others are not
+    Y[1, :5] += 150.0  # outliers (beyond the default clamp) in one patch: it is refitted without them, the others are not
     W = rng.random((B, M, T)) > 0.2
     valid = rng.random((B, M)) > 0.1
     block = btf.compress_block(Y, W, valid, dirs, max_rank=8)

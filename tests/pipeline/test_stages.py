@@ -105,3 +105,21 @@ def test_extraction_is_at_unit_irradiance_and_nominal_exposure(synth_capture, in
         ok = W[:, m] & (Y[:, m].max(-1) > 5)
         np.testing.assert_allclose(Y2[:, m][ok], (Y[:, m] * (w / gain)[..., None])[ok], rtol=1e-4)
         assert np.ptp(w[ok]) > 1e-3  # the weight differs from texel to texel
+
+
+def test_clipped_pixels_are_kept_at_their_value_or_excluded_on_request(synth_capture, inline_store):
+    """A pixel at or above ``saturation`` is an observation at its clipped value by default (the brightest
+    part of a highlight) and, with ``saturated = "exclude"``, dropped and counted as saturated."""
+    from lightdome.pipeline import stages
+    from lightdome.stores.capture import CaptureStore
+
+    st = BTFStore.open(inline_store)
+    cap = CaptureStore.open(synth_capture["capture"], mode="r")
+    params = {**st.provenance["parameters"], "saturation": 60}  # low enough that many pixels count as clipped
+    Yk, Wk, _, ek, *_ = stages.extract_block(cap, st, 0, 12, {**params, "saturated": "keep"})
+    Yx, Wx, _, ex, *_ = stages.extract_block(cap, st, 0, 12, {**params, "saturated": "exclude"})
+    sat = stages.EXCLUSION_KINDS.index("saturated")
+    assert ek[:, sat].sum() == 0 and ex[:, sat].sum() > 0
+    assert (Wx <= Wk).all() and (Wk & ~Wx).sum() == ex[:, sat].sum()
+    np.testing.assert_array_equal(Yk[Wx], Yx[Wx])  # the unclipped observations are the same
+    assert (Yk[Wk & ~Wx] > 0).all()  # the clipped ones carry their (bright) value

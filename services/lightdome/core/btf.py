@@ -28,7 +28,7 @@ import numpy as np
 from .conventions import normalize
 
 DEFAULT_EXPONENTS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
-DEFAULT_CLAMP = 40.0
+DEFAULT_CLAMP = 80.0
 DEFAULT_TOLERANCE = 0.01
 
 

@@ -24,7 +24,8 @@ class PipelineParams(BaseModel):
     refine_silhouettes: bool = Field(True, description="refine the ICP result so the mesh reprojects onto "
                                                        "the silhouettes")
     min_alignment_iou: float = Field(0.6, ge=0, le=1, description="fail the job below this reprojection IoU")
-    clamp: float | None = Field(40.0, gt=0, description="residual clamp |r| ≤ clamp (null: no clamp)")
+    clamp: float | None = Field(80.0, gt=0, description="residual clamp |r| ≤ clamp, 8-bit units at unit "
+                                                     "irradiance (null: no clamp; see docs/pipeline.md)")
     pca_tolerance: float = Field(0.01, gt=0, lt=1, description="PCA error below this fraction of the signal")
     pca_error: Literal["energy", "rms"] = Field(
         "energy", description="energy: squared PCA error ≤ tolerance × signal energy; rms: ‖error‖ ≤ "
@@ -46,7 +47,10 @@ class PipelineParams(BaseModel):
                                       description="a patch's sample is valid when this fraction of its texels "
                                                   "was observed")
     grazing_deg: float = Field(80.0, gt=0, le=90, description="exclude samples with view or light beyond this")
-    saturation: int = Field(254, ge=1, le=255, description="exclude samples with any channel ≥ this")
+    saturation: int = Field(254, ge=1, le=255, description="a sample with any channel ≥ this is clipped")
+    saturated: Literal["keep", "exclude"] = Field(
+        "keep", description="clipped samples: 'keep' fits them at their clipped value (the brightest "
+                            "part of a highlight), 'exclude' drops them (see docs/pipeline.md)")
     seed: int = Field(0, description="seed of the patch clustering (the store is deterministic given it)")
     truth_frames: int = Field(6, ge=0, le=1000, description="frames scored against the simulator's true "
                                                             "silhouettes (simulated captures only)")

@@ -971,7 +971,10 @@ def _frames(cap: CaptureStore, batch: int = 12):
 
 
 def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, params: dict):
-    """Observed textures Y (Pb,M,T,3), observed mask W (Pb,M,T), dirs (Pb,M,4), exclusion counts (Pb,6)."""
+    """Observed textures Y (Pb,M,T,3), observed mask W (Pb,M,T), dirs (Pb,M,4), exclusion counts (Pb,6).
+
+    Clipped pixels (any channel ≥ ``params["saturation"]``) are observations at their clipped value unless
+    ``params["saturated"] == "exclude"``; the "saturated" count is of the excluded ones."""
     import open3d as o3d
 
     g = store.group
@@ -1044,13 +1047,17 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
             ok[lit_c[~shadowed[lit_c]]] = True
             col[ok] = bilinear(image, uv[ok])
         saturated = ok & (col.max(axis=1) >= params["saturation"])
-        ok &= ~saturated
+        # a clipped pixel is still the best value there is for the brightest part of a highlight: kept at
+        # its clipped value by default (+0.06 dB undeformed, +0.4 dB deformed on the can at 256², where
+        # dropping them left the model to guess the peaks from dimmer neighbours; docs/pipeline.md)
+        if params.get("saturated", "keep") == "exclude":
+            ok &= ~saturated
         # radiometry (attrs["radiometry"]): unit irradiance at the texel and nominal exposure — divide out
         # the capture lamp's falloff at the texel's distance to the lamp at this pose and the frame's gain
         if ok.any():
             d_l = np.linalg.norm(L_o - x[ok], axis=1)
             col[ok] /= (falloff_weight(d_l, lamp_d, falloff) * gains[m])[:, None]
-        kinds = (outside, occluded, back, grazing, shadowed, saturated)
+        kinds = (outside, occluded, back, grazing, shadowed, saturated & ~ok)
         # count each excluded texel once, under the first reason that applies
         remaining = hasf.copy()
         for k, mk in enumerate(kinds):
