@@ -1,7 +1,7 @@
 """Benchmark of the pipeline (not a test): the paper's table and timings on the `can`.
 
     .venv/bin/python bench/bench_pipeline.py [--n-patches 1764] [--frames 72] [--out /tmp/bench-pipeline]
-        [--workers N] [--reuse] [--param KEY=JSON ...] [--store PATH]
+        [--workers N] [--reuse] [--param KEY=JSON ...] [--store PATH] [--scene can]
 
 Uses the simulator's ``can`` scene and the rig's ``paper-72`` plan when they are importable
 (lightdome.sim.direct_capture, lightdome.models.plan), else the pipeline's built-in synthetic can with
@@ -23,7 +23,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 PAPER = {"fit": 2.0, "pca": 4.96, "total": 6.96, "no_clamp": 8.96, "pca_only": 6.95}
 
 
-def make_capture(out: Path, frames: int) -> dict:
+def make_capture(out: Path, frames: int, scene: str = "can") -> dict:
     try:
         from lightdome.models.plan import builtin_plan
         from lightdome.sim.direct_capture import write_capture
@@ -33,12 +33,14 @@ def make_capture(out: Path, frames: int) -> dict:
         poses = [p.as_list() for p in plan.listed_poses()]
         while len(poses) < frames:  # 288: the plan four times with λ and α offsets would be better
             poses += [[a + 7.5 * (len(poses) // 72), b, g, lam] for a, b, g, lam in poses[:72]]
-        cap = out / "can.zarr"
-        write_capture("can", poses[:frames], str(cap), backgrounds_lambda=plan.background_lambdas(),
+        cap = out / f"{scene}.zarr"
+        write_capture(scene, poses[:frames], str(cap), backgrounds_lambda=plan.background_lambdas(),
                       include_scan=False)
-        scan, _ = write_scan("can", out / "can-scan.ply")
-        return {"capture": str(cap), "scan": str(scan), "source": "lightdome.sim can + paper-72"}
+        scan, _ = write_scan(scene, out / f"{scene}-scan.ply")
+        return {"capture": str(cap), "scan": str(scan), "source": f"lightdome.sim {scene} + paper-72"}
     except ImportError as exc:
+        if scene != "can":
+            raise SystemExit(f"--scene {scene} needs lightdome.sim ({exc})") from exc
         import numpy as np
 
         from lightdome.pipeline.synthetic import paper72_poses, write_synthetic
@@ -108,6 +110,9 @@ def main() -> None:
     ap.add_argument("--param", action="append", default=[], metavar="KEY=JSON",
                     help="override a pipeline parameter, e.g. --param normal_smoothing_mm=0 (repeatable)")
     ap.add_argument("--store", help="write the BTF store here (default OUT/f<frames>/btf.zarr)")
+    ap.add_argument("--scene", default="can",
+                    help="simulated scene to capture (built-in name or file; default can); a scene other "
+                         "than the can gets its own folder, OUT/<scene>-f<frames>")
     a = ap.parse_args()
     overrides = {}
     for kv in a.param:
@@ -116,7 +121,7 @@ def main() -> None:
     from lightdome.models.jobs import JobRequest, PipelineParams
     from lightdome.pipeline import stages
 
-    out = Path(a.out) / f"f{a.frames}"
+    out = Path(a.out) / (f"f{a.frames}" if a.scene == "can" else f"{Path(a.scene).stem}-f{a.frames}")
     import shutil
 
     t0 = time.perf_counter()
@@ -125,7 +130,7 @@ def main() -> None:
     else:
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True)
-        cap = make_capture(out, a.frames)
+        cap = make_capture(out, a.frames, a.scene)
         (out / "capture.json").write_text(json.dumps(cap))
     print(f"capture: {cap['source']}, {a.frames} frames, {time.perf_counter() - t0:.1f} s")
     spec = JobRequest(capture=cap["capture"], scan=cap["scan"], out=a.store or str(out / "btf.zarr"),

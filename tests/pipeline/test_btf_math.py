@@ -184,3 +184,33 @@ def test_a_block_is_compressed_as_its_patches_one_by_one():
         np.testing.assert_allclose(block[b].ks, one.ks, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(block[b].rms_error, one.rms_error, rtol=1e-9)
     assert [pc.p for pc in block] == [8.0, 32.0, 2.0, 16.0]
+
+
+def test_each_patch_keeps_the_diffuse_model_its_observations_follow():
+    """Patches rendered with the coupled diffuse come out coupled with their kd, ks and exponent; Lambert
+    patches stay Lambert; with ("lambert",) every patch is Lambert (the paper's model)."""
+    rng = np.random.default_rng(11)
+    B, M, T, C = 4, 60, 9, 3
+    dirs = np.stack([_dirs(M, rng) for _ in range(B)])
+    kd = rng.uniform(50, 200, (B, T, C))
+    ks = rng.uniform(10, 60, (B, T, C))
+    truth = [1, 0, 1, 0]
+    Y = np.stack([btf.phong_eval(kd[b], ks[b], 16.0, dirs[b], diffuse=truth[b]) for b in range(B)])
+    Y += rng.normal(0, 0.5, Y.shape)
+    W, valid = np.ones((B, M, T), bool), np.ones((B, M), bool)
+    both = btf.compress_block(Y, W, valid, dirs, max_rank=4, diffuse=("lambert", "coupled"))
+    assert [pc.diffuse for pc in both] == truth
+    for b, pc in enumerate(both):
+        assert pc.p == 16.0
+        np.testing.assert_allclose(pc.kd, kd[b], rtol=0.02)
+        # what the store keeps reconstructs the observations with the patch's own model
+        rec = btf.reconstruct(pc.kd, pc.ks, pc.p, dirs[b], pc.basis, pc.coeffs, diffuse=pc.diffuse)
+        assert np.sqrt(np.mean((rec - Y[b]) ** 2)) < 1.0
+    lam = btf.compress_block(Y, W, valid, dirs, max_rank=4)
+    assert [pc.diffuse for pc in lam] == [0, 0, 0, 0]
+    assert lam[0].phong_rms > 3 * both[0].phong_rms  # Lambert cannot follow the coupled patch
+    # the shape: 1 facing lamp and camera, darker towards grazing light or view, symmetric in the two
+    assert btf.coupled_diffuse(1.0, 1.0) == 1.0
+    assert btf.coupled_diffuse(0.2, 1.0) == btf.coupled_diffuse(1.0, 0.2) < btf.coupled_diffuse(0.6, 1.0) < 1.0
+    with np.testing.assert_raises(ValueError):
+        btf.compress_block(Y, W, valid, dirs, diffuse=("oren-nayar",))

@@ -34,8 +34,11 @@ def test_fit_and_compression_reconstruct_the_observations(inline_store):
     assert q["phong_rms"] > q["rms_error"]  # the eigen-textures add what Phong cannot express
     assert q["patches_with_data"] == st.n_patches
     assert sum(q["excluded_texel_samples"].values()) > 0
-    # exponents were chosen per patch, among the candidates
+    # exponents were chosen per patch, among the candidates, and so were the diffuse models
     assert set(np.unique(st.phong["p"])) <= {1, 2, 4, 8, 16, 32, 64, 128}
+    assert set(np.unique(st.phong["diffuse"])) <= {0, 1}
+    assert sum(q["diffuse_models"].values()) == q["patches_with_data"]
+    assert st.attrs["diffuse_models"] == ["lambert", "coupled"]
 
 
 def test_patch_frames_are_orthonormal_and_consistent(inline_store):

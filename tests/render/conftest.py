@@ -39,6 +39,30 @@ def cyl_texel(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def cyl_texel_coupled(tmp_path_factory):
+    """``cyl_texel`` with every other patch on the coupled diffuse model."""
+    from lightdome.render.btfdata import load_btf
+
+    from .synth import write_store
+
+    path = tmp_path_factory.mktemp("render-texel-coupled") / "cyltc.zarr"
+    write_store(path, phong_normals="texel", diffuse="alternate")
+    return load_btf(path)
+
+
+@pytest.fixture(scope="session")
+def cyl_coupled(tmp_path_factory):
+    """The cylinder of ``cyl`` (patch Phong), every other patch with the coupled diffuse model."""
+    from lightdome.render.btfdata import load_btf
+
+    from .synth import write_store
+
+    path = tmp_path_factory.mktemp("render-coupled") / "cylc.zarr"
+    write_store(path, diffuse="alternate")
+    return load_btf(path)
+
+
+@pytest.fixture(scope="session")
 def rasterizer():
     from lightdome.render.raster import shared_rasterizer
 

@@ -31,7 +31,7 @@ def capture_poses():
 
 
 def write_store(path: str | Path, *, n_az: int = 12, n_h: int = 4, S: int = 8,
-                phong_normals: str = "patch") -> str:
+                phong_normals: str = "patch", diffuse: str = "lambert") -> str:
     import open3d as o3d
 
     verts, faces = cylinder_mesh()
@@ -100,7 +100,10 @@ def write_store(path: str | Path, *, n_az: int = 12, n_h: int = 4, S: int = 8,
         "patches/texel_position": on.reshape(P, S, S, 3), "patches/texel_normal": normal,
         "patches/texel_inside": np.ones((P, S, S), bool), "patches/frame": frame,
         "patches/centre": centre, "samples/dirs": dirs, "samples/valid": valid,
-        "phong/kd": kd, "phong/ks": ks, "phong/p": pexp, "pca/mean": np.zeros((P, S, S, 3), np.float16),
+        "phong/kd": kd, "phong/ks": ks, "phong/p": pexp,
+        # "alternate": every other patch has the coupled diffuse model (core.btf.DIFFUSE_MODELS)
+        "phong/diffuse": (np.arange(P) % 2 if diffuse == "alternate" else np.zeros(P)).astype(np.uint8),
+        "pca/mean": np.zeros((P, S, S, 3), np.float16),
         "pca/basis": basis.astype(np.float16), "pca/rank": np.full(P, K, np.int16), "pca/coeffs": coeffs,
     })
     st.update_attrs(status="success")

@@ -203,3 +203,31 @@ def test_the_default_pixel_filter_grows_to_two_texels_in_close_ups(cyl, rasteriz
     s, _ = sigma(150, 256)
     explicit = render(cyl, _req(**body, options={"pixel_filter_px": s}), rasterizer).image
     np.testing.assert_array_equal(auto, explicit)
+
+
+def test_coupled_diffuse_patches_darken_towards_grazing_and_lambert_ones_do_not_change(cyl, cyl_coupled,
+                                                                                      rasterizer):
+    """phong/diffuse = 1 (coupled): the same kd renders darker, the more so the more grazing the view (the
+    cylinder's flanks); Lambert patches of the same store render exactly as before."""
+    kw = dict(camera={"position": [0, 0, 400], "fov_deg": 22, "width": SIZE, "height": SIZE},
+              lights=[{"position": [0, 0, 400], "intensity": 1.0}], falloff="none",
+              options={"model_only": True, "shadows": False, "pixel_filter_px": 0})
+    lam = render(cyl, _req(**kw), rasterizer)
+    cpl = render(cyl_coupled, _req(**kw), rasterizer)
+    assert np.array_equal(lam.mask, cpl.mask)
+    diff = lam.image.sum(-1) - cpl.image.sum(-1)  # > 0 exactly on the coupled patches
+    obj = lam.mask & (lam.image.sum(-1) > 0.02)
+    assert np.all(diff[obj] > -1e-6)  # never brighter
+    darker = obj & (diff > 1e-4)
+    assert 0.3 < darker.sum() / obj.sum() < 0.7  # about every other patch
+    same = obj & ~darker
+    np.testing.assert_allclose(lam.image[same], cpl.image[same], atol=1e-6)
+    # the ratio falls off towards the silhouette (grazing view and light): the cylinder's axis is y
+    cols = np.nonzero(darker.any(0))[0]
+    centre, edge = cols.mean(), np.abs(cols - cols.mean()).max()
+    ratio = cpl.image.sum(-1) / np.maximum(lam.image.sum(-1), 1e-9)
+    colpos = np.abs(np.arange(lam.mask.shape[1]) - centre)[None, :].repeat(lam.mask.shape[0], 0)
+    inner = darker & (colpos < 0.3 * edge)
+    outer = darker & (colpos > 0.8 * edge)
+    assert inner.any() and outer.any()
+    assert ratio[outer].mean() < ratio[inner].mean() - 0.1

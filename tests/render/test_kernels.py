@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lightdome.core import interp, shading
-from lightdome.core.btf import phong_factors_from_cosines
+from lightdome.core.btf import coupled_diffuse, phong_factors_from_cosines
 from lightdome.core.conventions import normalize
 from lightdome.models.render_request import RenderRequest
 from lightdome.render import engine, kernels
@@ -102,7 +102,7 @@ def test_pixel_surface_flags_degenerate_faces():
 
 def _reference_shade(args) -> np.ndarray:
     """Vectorised numpy version of kernels.shade_pixels (same arguments), returning (N, 3)."""
-    (out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_ok, record, p_exp, use_mean, coef, fade,
+    (out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_ok, record, p_exp, diffuse, use_mean, coef, fade,
      nl_patch, spec_patch, texel_phong, cof, rest_vn, def_vn, faces, deformed, cam, kind, lvec, lcol, falloff,
      lamp_distance, shadow) = args
     K = coef.shape[2]
@@ -137,7 +137,9 @@ def _reference_shade(args) -> np.ndarray:
             l = np.broadcast_to(lvec[k], x_def.shape)  # noqa: E741
         resid = np.einsum("nk,nkc->nc", coef[code, k], E) + (mean if use_mean else 0.0)
         if texel_phong:
-            nl, rv = phong_factors_from_cosines(np.sum(tn * l, 1), np.sum(tn * v, 1), np.sum(l * v, 1))
+            nv = np.sum(tn * v, 1)
+            nl, rv = phong_factors_from_cosines(np.sum(tn * l, 1), nv, np.sum(l * v, 1))
+            nl = np.where(diffuse[patch] == 1, nl * coupled_diffuse(nl, nv), nl)
             sp = rv ** p_exp[patch]
         else:
             nl, sp = nl_patch[code, k], spec_patch[code, k]
@@ -148,7 +150,7 @@ def _reference_shade(args) -> np.ndarray:
 
 @pytest.mark.parametrize("camera", [OUTSIDE, INSIDE], ids=["outside", "inside"])
 @pytest.mark.parametrize("deformation", [[], BEND], ids=["rest", "deformed"])
-@pytest.mark.parametrize("store", ["cyl", "cyl_texel"])
+@pytest.mark.parametrize("store", ["cyl", "cyl_texel", "cyl_texel_coupled"])
 @pytest.mark.parametrize("falloff", ["inverse", "inverse_square", "none"])
 def test_shade_pixels_matches_the_numpy_reference(monkeypatch, request, rasterizer, store, deformation, falloff,
                                                    camera):
@@ -159,7 +161,9 @@ def test_shade_pixels_matches_the_numpy_reference(monkeypatch, request, rasteriz
     got = args[0][args[1]]
     ref = _reference_shade(args)
     assert np.abs(ref).max() > 0.05  # the scene is lit
-    assert args[14].shape[2] > 0  # and the residual is part of it
+    assert args[15].shape[2] > 0  # and the residual is part of it
+    if store == "cyl_texel_coupled":  # both diffuse models are among the shaded pixels' patches
+        assert set(np.unique(args[13][args[2]])) == {0, 1}
     np.testing.assert_allclose(got, ref, atol=2e-5, rtol=1e-4)
 
 

@@ -10,7 +10,10 @@ Phong (per texel and channel, p per patch)::
 
     I = kd · max(n·l, 0) + ks · max(r·v, 0)^p ,   r = mirror of l about n
 
-kd and ks are found by linear least squares for every candidate exponent (ks per texel, or one per patch
+or, with the *coupled* diffuse model (one of the candidates a patch may pick), ``kd · max(n·l, 0) ·
+D(n·l, n·v)`` with Ashikhmin–Shirley's coupled-diffuse shape D (:func:`coupled_diffuse`).
+
+kd and ks are found by linear least squares for every candidate exponent (and diffuse model) (ks per texel, or one per patch
 shared by its texels); the patch keeps the exponent with the smallest total squared error; optionally
 (``refit_outliers``) entries whose residual exceeds the clamp are dropped and Phong is fitted once more
 without them. The residual ``Y - Phong`` is clamped to |r| ≤ clamp (larger values are
@@ -30,6 +33,33 @@ from .conventions import normalize
 DEFAULT_EXPONENTS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
 DEFAULT_CLAMP = 80.0
 DEFAULT_TOLERANCE = 0.01
+# diffuse models a patch may be fitted with (stored as an index into this tuple, phong/diffuse)
+DIFFUSE_MODELS = ("lambert", "coupled")
+_COUPLED_NORM = 1.0 / (1.0 - 0.5 ** 5) ** 2  # D = 1 facing lamp and camera, so kd keeps Lambert's meaning
+COUPLED_FORMULA = ("D = (1 - (1 - n.l/2)^5) * (1 - (1 - n.v/2)^5) / (1 - 0.5^5)^2, n.l and n.v clipped to "
+                   "[0, 1] (Ashikhmin-Shirley coupled diffuse)")
+
+
+def coupled_diffuse(nl, nv) -> np.ndarray:
+    """Ashikhmin–Shirley's coupled-diffuse shape D = (1 − (1 − n·l/2)⁵)(1 − (1 − n·v/2)⁵), normalised to 1
+    at n·l = n·v = 1 (cosines clipped to [0, 1]).
+
+    A glossy coat (paper, lacquer, plastic) reflects more of the light specularly towards grazing angles,
+    so less of it reaches the diffuse substrate and comes back out: the body darkens towards grazing
+    light *and* view, which Lambert's n·l alone cannot express (it depends on n·v not at all). Fitted as
+    one more candidate per patch, by least squares like the exponent, so a matte patch keeps Lambert.
+    """
+    a = np.clip(np.asarray(nl, np.float64), 0.0, 1.0)
+    b = np.clip(np.asarray(nv, np.float64), 0.0, 1.0)
+    return (1.0 - (1.0 - 0.5 * a) ** 5) * (1.0 - (1.0 - 0.5 * b) ** 5) * _COUPLED_NORM
+
+
+def diffuse_factor(model: int, nl, nv) -> np.ndarray:
+    """The regressor of kd: max(n·l, 0) (model 0, Lambert) or max(n·l, 0)·D(n·l, n·v) (1, coupled)."""
+    f = np.maximum(np.asarray(nl, np.float64), 0.0)
+    if DIFFUSE_MODELS[int(model)] == "coupled":
+        f = f * coupled_diffuse(nl, nv)
+    return f
 
 
 def unit_from_local(theta_deg, phi_deg) -> np.ndarray:
@@ -58,24 +88,42 @@ def phong_factors_from_cosines(nl, nv, lv) -> tuple[np.ndarray, np.ndarray]:
 
 
 def texel_phong_factors(position: np.ndarray, normal: np.ndarray, camera: np.ndarray,
-                        lamp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(max(n·l, 0), max(r·v, 0)) at texels with ``position`` and unit ``normal`` (..., 3) for a camera and
-    a point lamp at ``camera``, ``lamp`` (..., 3) in the same (object) frame; r = l mirrored about n.
-    The Phong factors of stores with ``attrs.phong_normals == "texel"``."""
+                        lamp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(max(n·l, 0), max(r·v, 0), n·v) at texels with ``position`` and unit ``normal`` (..., 3) for a camera
+    and a point lamp at ``camera``, ``lamp`` (..., 3) in the same (object) frame; r = l mirrored about n.
+    The Phong terms of stores with ``attrs.phong_normals == "texel"`` (n·v for the coupled diffuse)."""
     v = normalize(np.asarray(camera, np.float64) - position)
     l = normalize(np.asarray(lamp, np.float64) - position)  # noqa: E741
     dot = lambda a, b: np.einsum("...i,...i->...", a, b)  # noqa: E731
-    return phong_factors_from_cosines(dot(normal, l), dot(normal, v), dot(l, v))
+    nv = dot(normal, v)
+    return (*phong_factors_from_cosines(dot(normal, l), nv, dot(l, v)), nv)
+
+
+def view_cosines(dirs: np.ndarray) -> np.ndarray:
+    """n·v = cos θv for local directions ``dirs`` (..., 4) in degrees."""
+    return np.cos(np.deg2rad(np.asarray(dirs, np.float64)[..., 2]))
+
+
+def _with_diffuse(nl, nv, diffuse: int):
+    """``nl`` (max(n·l, 0)) times the coupled-diffuse shape for ``diffuse`` = 1; ``nl`` itself for 0."""
+    if DIFFUSE_MODELS[int(diffuse)] == "lambert":
+        return nl
+    if nv is None:
+        raise ValueError("the coupled diffuse model needs n·v: pass terms=(nl, rv, nv)")
+    return nl * coupled_diffuse(nl, nv)
 
 
 def phong_eval(kd: np.ndarray, ks: np.ndarray, p: float, dirs: np.ndarray,
-               terms: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+               terms: tuple[np.ndarray, ...] | None = None, diffuse: int = 0) -> np.ndarray:
     """Phong textures (M, T, C) for maps kd, ks (T, C), exponent p and sample directions (M, 4), or
-    per-texel factors ``terms`` ((M, T) each, see :func:`fit_phong`)."""
+    per-texel factors ``terms`` ((M, T) each: nl, rv and, for the coupled diffuse, nv; see
+    :func:`fit_phong`); ``diffuse`` indexes :data:`DIFFUSE_MODELS`."""
     if terms is not None:
-        nl, rv = terms
+        nl, rv = terms[0], terms[1]
+        nl = _with_diffuse(nl, terms[2] if len(terms) > 2 else None, diffuse)
         return nl[..., None] * kd[None] + (rv ** p)[..., None] * ks[None]
     nl, rv = phong_terms(dirs)
+    nl = _with_diffuse(nl, view_cosines(dirs), diffuse)
     return nl[:, None, None] * kd[None] + (rv ** p)[:, None, None] * ks[None]
 
 
@@ -118,7 +166,7 @@ def _factors(dirs: np.ndarray, terms, T: int) -> tuple[np.ndarray, np.ndarray]:
     """Phong factors (B, T, M) (texel-major) from per-texel ``terms`` ((B, M, T) each) or, without them,
     the patch directions ``dirs`` (B, M, 4)."""
     if terms is not None:
-        return tuple(np.ascontiguousarray(np.asarray(t, np.float64).transpose(0, 2, 1)) for t in terms)
+        return tuple(np.ascontiguousarray(np.asarray(t, np.float64).transpose(0, 2, 1)) for t in terms[:2])
     nl, rv = phong_terms(dirs)
     B, M = nl.shape
     return np.broadcast_to(nl[:, None, :], (B, T, M)), np.broadcast_to(rv[:, None, :], (B, T, M))
@@ -328,13 +376,15 @@ class PatchCompression:
     rms_error: float  # RMS reconstruction error over observed entries, 8-bit units
     phong_rms: float  # RMS error of Phong alone
     n_clamped: int  # residual entries clamped
+    diffuse: int = 0  # the patch's diffuse model, an index into DIFFUSE_MODELS
 
 
 def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.ndarray, *,
                    clamp: float | None = DEFAULT_CLAMP, tolerance: float = DEFAULT_TOLERANCE,
                    max_rank: int | None = None, exponents=DEFAULT_EXPONENTS,
                    measure: str = "energy", terms: tuple[np.ndarray, np.ndarray] | None = None,
-                   ks_per: str = "texel", refit_outliers: bool = True) -> PatchCompression:
+                   ks_per: str = "texel", refit_outliers: bool = True,
+                   diffuse: tuple[str, ...] = ("lambert",)) -> PatchCompression:
     """Phong fit, clamp and PCA of one patch; also the ranks without clamping and with PCA alone.
 
     ``Y`` (M, T, C), ``W`` (M, T) texel observed, ``valid`` (M,) the sample counts for this patch,
@@ -344,26 +394,57 @@ def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     return compress_block(np.asarray(Y)[None], np.asarray(W)[None], np.asarray(valid)[None],
                           np.asarray(dirs)[None], clamp=clamp, tolerance=tolerance, max_rank=max_rank,
                           exponents=exponents, measure=measure,
-                          terms=None if terms is None else (terms[0][None], terms[1][None]), ks_per=ks_per,
-                          refit_outliers=refit_outliers)[0]
+                          terms=None if terms is None else tuple(t[None] for t in terms), ks_per=ks_per,
+                          refit_outliers=refit_outliers, diffuse=diffuse)[0]
 
 
 def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.ndarray, *,
                    clamp: float | None = DEFAULT_CLAMP, tolerance: float = DEFAULT_TOLERANCE,
                    max_rank: int | None = None, exponents=DEFAULT_EXPONENTS,
                    measure: str = "energy", terms: tuple[np.ndarray, np.ndarray] | None = None,
-                   ks_per: str = "texel", refit_outliers: bool = True) -> list[PatchCompression]:
+                   ks_per: str = "texel", refit_outliers: bool = True,
+                   diffuse: tuple[str, ...] = ("lambert",)) -> list[PatchCompression]:
     """:func:`compress_patch` for B patches: ``Y`` (B, M, T, C), ``W`` (B, M, T), ``valid`` (B, M),
-    ``dirs`` (B, M, 4), ``terms`` (B, M, T) each. The Phong fits run on the whole block at once; the PCA
-    per patch. Patches without a valid sample get an empty result (rank 0, zero maps)."""
+    ``dirs`` (B, M, 4), ``terms`` (B, M, T) each (nl, rv and, for the coupled diffuse, nv). The Phong fits
+    run on the whole block at once; the PCA per patch. Patches without a valid sample get an empty
+    result (rank 0, zero maps).
+
+    ``diffuse``: the candidate diffuse models (names of :data:`DIFFUSE_MODELS`); each patch keeps the one
+    whose best exponent gives the smaller squared error, the first on a tie (so ("lambert",) is plain
+    Phong, the paper's model)."""
     Y = np.asarray(Y)
     B, M, T, C = Y.shape
     valid = np.asarray(valid, dtype=bool)
+    models = [DIFFUSE_MODELS.index(m) if m in DIFFUSE_MODELS else -1 for m in diffuse]
+    if not models or min(models) < 0:
+        raise ValueError(f"diffuse models must be a non-empty subset of {DIFFUSE_MODELS}, not {diffuse!r}")
     # texel-major layout (B, T, C, M): samples last, see fit_phong_batch
     Yt = np.ascontiguousarray(Y.transpose(0, 2, 3, 1), dtype=np.float64)
     Wt = np.ascontiguousarray((np.asarray(W, dtype=bool) & valid[..., None]).transpose(0, 2, 1))
-    nlt, rvt = _factors(np.asarray(dirs, np.float64), terms, T)
-    kd, ks, p, _ = fit_phong_batch(Yt, Wt, nlt, rvt, exponents, ks_per=ks_per)
+    nl_lambert, rvt = _factors(np.asarray(dirs, np.float64), terms, T)
+    nvt = None
+    if terms is None:
+        nvt = np.broadcast_to(view_cosines(dirs)[:, None, :], (B, T, M))
+    elif len(terms) > 2:
+        nvt = np.asarray(terms[2], np.float64).transpose(0, 2, 1)
+    kd = ks = None
+    p = best_sse = np.zeros(B)
+    model = np.full(B, models[0], np.int64)
+    for mi in models:
+        kd_m, ks_m, p_m, sse_m = fit_phong_batch(Yt, Wt, _with_diffuse(nl_lambert, nvt, mi), rvt, exponents,
+                                                 ks_per=ks_per)
+        if kd is None:
+            kd, ks, p, best_sse = kd_m, ks_m, p_m, sse_m
+            continue
+        better = sse_m < best_sse - 1e-9 * np.maximum(best_sse, 1.0)
+        kd = np.where(better[:, None, None], kd_m, kd)
+        ks = np.where(better[:, None, None], ks_m, ks)
+        p, best_sse = np.where(better, p_m, p), np.where(better, sse_m, best_sse)
+        model = np.where(better, mi, model)
+    # each patch's own diffuse regressor from here on (prediction, refit, PCA)
+    nlt = nl_lambert
+    for mi in set(model.tolist()) - {0}:
+        nlt = np.where((model == mi)[:, None, None], _with_diffuse(nl_lambert, nvt, mi), nlt)
 
     def predict(kd, ks, p, nlt, rvt):
         return nlt[:, :, None, :] * kd[..., None] + (rvt ** p[:, None, None])[:, :, None, :] * ks[..., None]
@@ -407,17 +488,18 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
             rms_error=float(np.sqrt(np.sum(err ** 2) / n_obs)),
             phong_rms=float(np.sqrt(np.sum(R[b] ** 2) / n_obs)),
             n_clamped=int(np.sum(np.abs(R[b]) > clamp)) if clamp is not None else 0,
+            diffuse=int(model[b]),
         ))
     return out
 
 
-def reconstruct(kd, ks, p, dirs, basis, coeffs, mean=None, terms=None) -> np.ndarray:
+def reconstruct(kd, ks, p, dirs, basis, coeffs, mean=None, terms=None, diffuse: int = 0) -> np.ndarray:
     """Texture(s) of a patch: Phong + mean + Σ_k coeffs·basis.
 
     ``kd``, ``ks`` (..., C) texel maps (any texel shape), ``dirs`` (4,) or (M, 4), ``basis`` (K, ...same
-    as kd), ``coeffs`` (K,) or (M, K). ``terms``: per-texel Phong factors (nl, rv), each (M, ...texel
-    shape) (stores with per-texel normals), instead of the patch's from ``dirs``. Returns the texture(s)
-    in 8-bit units (float, not clipped).
+    as kd), ``coeffs`` (K,) or (M, K). ``terms``: per-texel Phong factors (nl, rv[, nv]), each (M, ...texel
+    shape) (stores with per-texel normals), instead of the patch's from ``dirs``; ``diffuse`` the patch's
+    diffuse model (:data:`DIFFUSE_MODELS`). Returns the texture(s) in 8-bit units (float, not clipped).
     """
     dirs = np.asarray(dirs, dtype=np.float64)
     single = dirs.ndim == 1
@@ -428,9 +510,12 @@ def reconstruct(kd, ks, p, dirs, basis, coeffs, mean=None, terms=None) -> np.nda
     if terms is None:
         nl, rv = phong_terms(dirs2)
         extra = (slice(None),) + (None,) * kd.ndim
-        nl, rv = nl[extra], rv[extra]
+        nl = _with_diffuse(nl, view_cosines(dirs2), diffuse)[extra]
+        rv = rv[extra]
     else:
-        nl, rv = (np.asarray(t, np.float64)[..., None] for t in terms)
+        t3 = [np.asarray(t, np.float64)[..., None] for t in terms]
+        nl = _with_diffuse(t3[0], t3[2] if len(t3) > 2 else None, diffuse)
+        rv = t3[1]
     out = nl * kd[None] + (rv ** p) * ks[None]
     basis = np.asarray(basis, np.float64)
     if basis.shape[0]:

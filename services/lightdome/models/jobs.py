@@ -43,6 +43,12 @@ class PipelineParams(BaseModel):
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
     exponents: list[float] = Field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64, 128],
                                    min_length=1, description="candidate Phong exponents (one chosen per patch)")
+    diffuse: list[Literal["lambert", "coupled"]] = Field(
+        default_factory=lambda: ["lambert", "coupled"], min_length=1, max_length=2,
+        description="candidate diffuse models, one chosen per patch by least squares like the exponent: "
+                    "'lambert' (kd·n·l, the paper's Phong) and 'coupled' (Ashikhmin–Shirley's coupled "
+                    "diffuse, darker towards grazing light and view, as under a glossy coat); "
+                    "['lambert'] is the paper's model (see docs/pipeline.md)")
     min_texel_fraction: float = Field(0.5, gt=0, le=1,
                                       description="a patch's sample is valid when this fraction of its texels "
                                                   "was observed")

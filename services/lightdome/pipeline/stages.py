@@ -215,6 +215,8 @@ def prepare(spec: dict, progress: Progress = _noop) -> dict:
         "euler_convention": a.get("euler_convention"), "lambda_convention": a.get("lambda_convention"),
         "radiometry": radiometry_attrs(cap),
         "phong_normals": PHONG_NORMALS,
+        "diffuse_models": list(btfmath.DIFFUSE_MODELS),
+        "diffuse_formula": btfmath.COUPLED_FORMULA,
     })
     store.write_array("poses/measured", cap.measured_poses())
     # where the camera and the lamp were, in the object frame, for every sample: a reader of the store
@@ -999,6 +1001,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     # per-texel Phong factors max(n·l, 0), max(r·v, 0) with each texel's normal and directions
     tnl = np.zeros((Pb, M, T), np.float32)
     trv = np.zeros((Pb, M, T), np.float32)
+    tnv = np.zeros((Pb, M, T), np.float32)  # n·v, for the coupled diffuse model
     dirs = np.zeros((Pb, M, 4), np.float32)
     excl = np.zeros((Pb, len(EXCLUSION_KINDS)), np.int64)
     x = pos.reshape(-1, 3)
@@ -1018,6 +1021,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
         f_nl, f_rv = btfmath.phong_factors_from_cosines(nl, nv, np.sum(ldir * vdir, 1))  # docs/stores.md
         tnl[:, m] = f_nl.reshape(Pb, T)
         trv[:, m] = f_rv.reshape(Pb, T)
+        tnv[:, m] = nv.reshape(Pb, T)
         # local directions of the whole patch (at its centre)
         tl, pl = local_angles(frame, normalize(L_o - centre))
         tv, pv = local_angles(frame, normalize(c_o - centre))
@@ -1066,7 +1070,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
             remaining &= ~mk
         Y[:, m] = col.reshape(Pb, T, 3)
         W[:, m] = ok.reshape(Pb, T)
-    return Y, W, dirs, excl, has, (tnl, trv)
+    return Y, W, dirs, excl, has, (tnl, trv, tnv)
 
 
 def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
@@ -1081,7 +1085,7 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
     if params.get("fault_delay_s"):
         time.sleep(params["fault_delay_s"])
     cap = open_capture(spec["capture"])
-    Y, W, dirs, excl, has, (tnl, trv) = extract_block(cap, store, start, stop, params)
+    Y, W, dirs, excl, has, terms = extract_block(cap, store, start, stop, params)
     texel_phong = store.attrs.get("phong_normals") == "texel"
     Pb, M, T, C = Y.shape
     S, K = store.patch_size, store.max_rank
@@ -1089,7 +1093,8 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
     valid = W.sum(2) >= params["min_texel_fraction"] * n_has[:, None]
     out = {
         "phong/kd": np.zeros((Pb, S, S, C), np.float32), "phong/ks": np.zeros((Pb, S, S, C), np.float32),
-        "phong/p": np.zeros(Pb, np.float32), "pca/basis": np.zeros((Pb, K, S, S, C), np.float16),
+        "phong/p": np.zeros(Pb, np.float32), "phong/diffuse": np.zeros(Pb, np.uint8),
+        "pca/basis": np.zeros((Pb, K, S, S, C), np.float16),
         "pca/rank": np.zeros(Pb, np.int16), "pca/coeffs": np.zeros((Pb, M, K), np.float32),
         "samples/dirs": dirs, "samples/valid": valid, "samples/filled": np.zeros((Pb, M), bool),
         "samples/texels_seen": W.sum(2).astype(np.int16), "samples/excluded": excl.astype(np.int32),
@@ -1110,13 +1115,15 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
         pcs = btfmath.compress_block(Y[idx], W[idx], valid[idx], dirs[idx], clamp=params["clamp"],
                                      tolerance=params["pca_tolerance"], max_rank=K, exponents=exps,
                                      measure=params.get("pca_error", "energy"),
-                                     terms=(tnl[idx], trv[idx]) if texel_phong else None,
+                                     terms=tuple(t[idx] for t in terms) if texel_phong else None,
                                      ks_per=params.get("ks_per", "texel"),
-                                     refit_outliers=params.get("refit_without_outliers", True))
+                                     refit_outliers=params.get("refit_without_outliers", True),
+                                     diffuse=tuple(params.get("diffuse", ("lambert",))))
         for i, pc in zip(idx, pcs, strict=True):
             out["phong/kd"][i] = pc.kd.reshape(S, S, C)
             out["phong/ks"][i] = pc.ks.reshape(S, S, C)
             out["phong/p"][i] = pc.p
+            out["phong/diffuse"][i] = pc.diffuse
             out["pca/rank"][i] = pc.rank
             out["pca/basis"][i, :pc.rank] = pc.basis.reshape(pc.rank, S, S, C).astype(np.float16)
             if pc.rank:
@@ -1205,6 +1212,9 @@ def quality_report(store: BTFStore) -> dict:
         "rel_error": mean(np.asarray(g["quality/rel_error"][...])),
         "patches_with_data": int(used.sum()), "n_patches": store.n_patches,
         "excluded_texel_samples": {k: int(v) for k, v in zip(EXCLUSION_KINDS, excl, strict=True)},
+        # patches (with data) per diffuse model the fit chose
+        "diffuse_models": {name: int(np.sum(used & (store.diffuse_models() == i)))
+                           for i, name in enumerate(btfmath.DIFFUSE_MODELS)},
         "alignment": alignment,
         "silhouette_iou": st.get("silhouettes", {}).get("silhouette_iou"),
         "hull_iou": al.get("hull_iou"),

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lightdome.core import btf as btfmath
 from lightdome.core import interp, shading
 from lightdome.core.camera import PinholeCamera
 from lightdome.core.conventions import normalize
@@ -230,6 +231,9 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     v_loc = np.einsum("pij,pj->pi", frames, vdir)
     v_loc_l = np.broadcast_to(v_loc[:, None], l_loc.shape)
     nl, rv = shading.phong_factors(l_loc, v_loc_l)  # (Pv, L)
+    coupled = data.diffuse[vis] == 1
+    if coupled.any():  # per-patch Phong: the coupled diffuse model's shape at the patch centre
+        nl = np.where(coupled[:, None], nl * btfmath.coupled_diffuse(nl, v_loc_l[..., 2]), nl)
     spec = rv ** data.p_exp[vis][:, None]
     if req.options.model_only:
         coef = np.zeros((len(vis), L, 0))
@@ -268,7 +272,7 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     flat_image = image.reshape(-1, 3)
     kernels.shade_pixels(
         flat_image, pix, p, p_local, ij, x_def, bary, f, flags,
-        S, data.texel_ok.reshape(P, SS), data.texel_record, data.p_exp,
+        S, data.texel_ok.reshape(P, SS), data.texel_record, data.p_exp, data.diffuse,
         data.mean_nonzero and not req.options.model_only,
         np.ascontiguousarray(coef, np.float64), np.ascontiguousarray(fade), np.ascontiguousarray(nl),
         np.ascontiguousarray(spec), data.texel_phong, cof, data.vertex_normal, def_vn, data.faces, deformed,

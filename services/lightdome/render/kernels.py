@@ -28,6 +28,7 @@ BACK = 4  # the pixel sees the back of its patch (face and patch both turn away 
 # light kinds and falloff codes of :func:`shade_pixels`
 DISTANT, POINT = 0, 1
 FALLOFF_CODES = {"none": 0, "inverse": 1, "inverse_square": 2}
+COUPLED_NORM = 1.0 / (1.0 - 0.5 ** 5) ** 2  # core.btf._COUPLED_NORM
 
 
 @njit(cache=True, nogil=True)
@@ -180,8 +181,16 @@ def shadow_rays(x, normal, kind, lvec, eps):
     return rays
 
 
+@njit(cache=True, nogil=True)
+def _coupled(nl, nv):
+    """core.btf.coupled_diffuse for one pair of cosines."""
+    a = min(max(nl, 0.0), 1.0)
+    b = min(max(nv, 0.0), 1.0)
+    return (1.0 - (1.0 - 0.5 * a) ** 5) * (1.0 - (1.0 - 0.5 * b) ** 5) * COUPLED_NORM
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
-def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_ok, record, p_exp, use_mean,
+def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_ok, record, p_exp, diffuse, use_mean,
                  coef, fade, nl_patch, spec_patch, texel_phong, cof, rest_vn, def_vn, faces, deformed, cam,
                  kind, lvec, lcol, falloff, lamp_distance, shadow):
     """The lamp sum of every object pixel, written into ``out`` (H·W, 3) float32 at ``pix``.
@@ -191,7 +200,8 @@ def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_o
     (:attr:`BTFData.texel_record`: one contiguous row per texel, so a tap is two cache lines instead of
     a dozen scattered ones) —, the residual ``mean + Σ_k c_k E_k`` (``coef`` (C, L, K) per (patch, side)
     ``code`` and lamp, faded by ``fade`` (C, L) at the horizon), plus Phong: per patch (``nl_patch``,
-    ``spec_patch`` (C, L)) or, for ``texel_phong`` stores, per pixel with the interpolated texel normal
+    ``spec_patch`` (C, L), the diffuse model included) or, for ``texel_phong`` stores, per pixel with
+    the interpolated texel normal and the patch's ``diffuse`` model (P,) (1: coupled, core.btf)
     (deformed: turned by the patch's normal map ``cof`` and the smallest rotation from the rest to the
     deformed vertex normal), times falloff · intensity · colour (``lcol``) · ``shadow`` (N, L); 8-bit
     units in, 1.0 = 255 out.
@@ -284,6 +294,8 @@ def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_o
                 nl = tn0 * lx0 + tn1 * lx1 + tn2 * lx2
                 rv = 2.0 * nl * nv - (lx0 * vx0 + lx1 * vx1 + lx2 * vx2)
                 nl = max(nl, 0.0)
+                if diffuse[p] == 1:
+                    nl *= _coupled(nl, nv)
                 sp = math.pow(rv, p_exp[p]) if rv > 0.0 else 0.0
             else:
                 nl = nl_patch[c, l]

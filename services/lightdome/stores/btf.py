@@ -22,7 +22,8 @@ from lightdome.core.btf import texel_phong_factors
 from lightdome.stores.capture import software_versions
 
 BTF_VERSION = 1
-PHONG_FORMULA = ("I = kd*max(n.l,0) + ks*max(r.v,0)^p + mean + sum_k coeffs[p,m,k]*basis[p,k]; "
+PHONG_FORMULA = ("I = kd*max(n.l,0)*D + ks*max(r.v,0)^p + mean + sum_k coeffs[p,m,k]*basis[p,k]; "
+                 "D = 1 where phong/diffuse is 0 (Lambert), else attrs.diffuse_formula (coupled); "
                  "l, v = unit vectors of samples/dirs (theta, phi in degrees) in the patch frame "
                  "(rows t, b, n of patches/frame; n = +z); r = (-l_x, -l_y, l_z) is l mirrored about n; "
                  "8-bit units, clip to [0, 255] for display")
@@ -89,6 +90,7 @@ class BTFStore:
             "phong/kd": ((P, S, S, 3), "float32", 0),
             "phong/ks": ((P, S, S, 3), "float32", 0),
             "phong/p": ((P,), "float32", 0),
+            "phong/diffuse": ((P,), "uint8", 0),
             "pca/mean": ((P, S, S, 3), "float16", 0),
             "pca/basis": ((P, K, S, S, 3), "float16", 0),
             "pca/rank": ((P,), "int16", 0),
@@ -204,8 +206,16 @@ class BTFStore:
 
     @cached_property
     def phong(self) -> dict[str, np.ndarray]:
-        """kd, ks (P,S,S,3) and p (P,)."""
-        return {"kd": self._a("phong/kd"), "ks": self._a("phong/ks"), "p": self._a("phong/p")}
+        """kd, ks (P,S,S,3), p (P,) and diffuse (P,): each patch's diffuse model, an index into
+        ``lightdome.core.btf.DIFFUSE_MODELS`` (0, Lambert, for stores written before it existed)."""
+        return {"kd": self._a("phong/kd"), "ks": self._a("phong/ks"), "p": self._a("phong/p"),
+                "diffuse": self.diffuse_models()}
+
+    def diffuse_models(self) -> np.ndarray:
+        """(P,) int: each patch's diffuse model (all Lambert in stores without ``phong/diffuse``)."""
+        if self.has("phong/diffuse"):
+            return self._a("phong/diffuse").astype(np.int64)
+        return np.zeros(self.n_patches, np.int64)
 
     @cached_property
     def rank(self) -> np.ndarray:
@@ -228,6 +238,7 @@ class BTFStore:
         kd = np.asarray(g["phong/kd"][p])
         ks = np.asarray(g["phong/ks"][p])
         pe = float(g["phong/p"][p])
+        diffuse = int(g["phong/diffuse"][p]) if "phong/diffuse" in g else 0
         mean = np.asarray(g["pca/mean"][p], dtype=np.float64)
         basis = np.asarray(g["pca/basis"][p, :k], dtype=np.float64)
         dirs = np.asarray(g["samples/dirs"][p, m])
@@ -240,7 +251,7 @@ class BTFStore:
             cam = np.atleast_2d(np.asarray(g["samples/camera_position"][m], np.float64))
             lamp = np.atleast_2d(np.asarray(g["samples/lamp_position"][m], np.float64))
             terms = texel_phong_factors(pos[None], nrm[None], cam[:, None, None], lamp[:, None, None])
-        return _reconstruct(kd, ks, pe, dirs, basis, coeffs, mean, terms)
+        return _reconstruct(kd, ks, pe, dirs, basis, coeffs, mean, terms, diffuse)
 
     def blocks_done(self) -> np.ndarray:
         return self._a("blocks/done") if self.has("blocks/done") else np.zeros(0, bool)
