@@ -59,3 +59,30 @@ def store_radiometry(store: str) -> str:
     from lightdome.stores.btf import BTFStore
 
     return BTFStore.open(store).attrs["radiometry"]["convention"]
+
+
+def test_evaluate_command_scores_random_held_out_poses(can_store, tmp_path):
+    """``lightdome evaluate --random N``: N reproducible random poses in the documented ranges."""
+    import json
+    import subprocess
+    import sys
+
+    from lightdome.render.evaluate import RANDOM_RANGES, random_cases
+
+    cases = random_cases(3, seed=5)
+    assert cases == random_cases(3, seed=5) and cases != random_cases(3, seed=6)
+    for case in cases:
+        for value, key in zip(case, ("alpha", "beta", "lambda"), strict=True):
+            lo, hi = RANDOM_RANGES[key]
+            assert lo <= value <= hi
+    store, scene = can_store
+    scene_file = tmp_path / "can-dim.json"  # the fixture's scene (dimmer lamp, smaller camera), as a file
+    scene_file.write_text(scene.model_dump_json())
+    out = subprocess.run([sys.executable, "-m", "lightdome", "evaluate", store, "--scene", str(scene_file), "--random", "2",
+                          "--seed", "5", "--size", "48", "--json"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    rep = json.loads(out.stdout)
+    assert [tuple(c) for c in rep["cases"]] == random_cases(2, seed=5)
+    # measured 39.4 / 40.4 dB (undeformed / deformed) at 48²
+    assert rep["summary"]["undeformed"]["full"]["psnr"] > 37.0
+    assert rep["summary"]["deformed"]["full"]["psnr"] > 37.0

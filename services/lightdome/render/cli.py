@@ -86,6 +86,10 @@ def register(app: typer.Typer) -> None:
         size: int = typer.Option(128, "--size", help="width and height of the evaluation images"),
         views: int = typer.Option(6, "--views", help="held-out views per case (at most 6)"),
         out_dir: Path | None = typer.Option(None, "--images", help="also write render/truth PNGs here"),
+        random: int = typer.Option(0, "--random", min=0, max=100,
+                                   help="score N random held-out poses instead of the fixed ones (α any, β "
+                                        "0–60°, λ 25–65°)"),
+        seed: int = typer.Option(42, "--seed", help="seed of --random"),
     ) -> None:
         """Score renders of held-out views, lamps and deformations against the simulator's truth.
 
@@ -95,8 +99,9 @@ def register(app: typer.Typer) -> None:
         import os
 
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-        from .evaluate import evaluate, format_report
+        from .evaluate import evaluate, format_report, random_cases
 
         report = evaluate(str(store), scene, size=size, n_views=views,
-                          images_dir=str(out_dir) if out_dir else None)
+                          images_dir=str(out_dir) if out_dir else None,
+                          cases=random_cases(random, seed) if random else None)
         typer.echo(json.dumps(report, indent=2) if as_json else format_report(report))

@@ -35,6 +35,15 @@ DEFORMATION = [{"op": "bend", "angle_deg": 60.0, "axis": [1.0, 0.0, 0.0]},
 HELD_OUT = [(0.0, 15.0, 45.0), (90.0, 45.0, 40.0), (180.0, 20.0, 50.0), (-90.0, 10.0, 35.0),
             (45.0, 40.0, 45.0), (-135.0, 25.0, 55.0)]
 METHODS = {"full": {}, "phong": {"model_only": True}, "nearest": {"interpolation": "nearest"}}
+# ranges of random held-out poses: any α, β up to paper-72's largest tilt, λ a little beyond its 30°–60°
+RANDOM_RANGES = {"alpha": (-180.0, 180.0), "beta": (0.0, 60.0), "lambda": (25.0, 65.0)}
+
+
+def random_cases(n: int, seed: int = 42) -> list[tuple[float, float, float]]:
+    """``n`` random held-out poses (α, β, λ), uniform in :data:`RANDOM_RANGES`, drawn case by case in
+    that order from ``numpy.random.default_rng(seed)`` (docs/render.md quotes seed 42)."""
+    rng = np.random.default_rng(seed)
+    return [tuple(float(rng.uniform(*RANDOM_RANGES[k])) for k in ("alpha", "beta", "lambda")) for _ in range(n)]
 
 
 def held_out_request(alpha: float, beta: float, lam: float, *, camera_distance: float, fov_deg: float,
