@@ -36,7 +36,10 @@ def test_stops_children_in_reverse_order_and_relays_output(tmp_path):
     out = io.StringIO()
     sup = Supervisor([spec("a", tmp_path), spec("b", tmp_path, wave=1), spec("c", tmp_path, wave=1)], out=out)
     t, result = run_in_thread(sup)
-    wait_for(lambda: len(sup.procs) == 3 and "hello from c" in out.getvalue(), 30, what="three children")
+    # every child has said hello, i.e. installed its SIGTERM handler (a child still starting up when the stop
+    # comes dies of the signal's default action without recording it: this raced under load)
+    wait_for(lambda: len(sup.procs) == 3 and all(f"hello from {n}" in out.getvalue() for n in "abc"), 30,
+             what="three children")
     pids = [p.pid for _, p in sup.procs]
     sup.request_stop()
     t.join(30)
