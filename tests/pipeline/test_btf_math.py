@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from lightdome.core import btf
 
@@ -214,3 +215,34 @@ def test_each_patch_keeps_the_diffuse_model_its_observations_follow():
     assert btf.coupled_diffuse(0.2, 1.0) == btf.coupled_diffuse(1.0, 0.2) < btf.coupled_diffuse(0.6, 1.0) < 1.0
     with np.testing.assert_raises(ValueError):
         btf.compress_block(Y, W, valid, dirs, diffuse=("oren-nayar",))
+
+
+def test_each_patch_keeps_the_specular_lobe_its_observations_follow():
+    """Patches rendered with an anisotropic half-vector lobe (sharp across t, or across b) come out with
+    that lobe and exponent; a Phong patch stays Phong; with ("phong",) every patch is Phong."""
+    rng = np.random.default_rng(12)
+    B, M, T, C = 3, 80, 6, 3
+    dirs = np.stack([_dirs(M, rng) for _ in range(B)])
+    kd = rng.uniform(50, 150, (B, T, C))
+    ks = rng.uniform(60, 120, (B, T, C))
+    truth = [(1, 16.0), (2, 32.0), (0, 8.0)]  # (lobe, p)
+    Y = np.stack([btf.phong_eval(kd[b], ks[b], p, dirs[b], lobe=lobe) for b, (lobe, p) in enumerate(truth)])
+    Y += rng.normal(0, 0.5, Y.shape)
+    W, valid = np.ones((B, M, T), bool), np.ones((B, M), bool)
+    got = btf.compress_block(Y, W, valid, dirs, max_rank=4, lobes=("phong", "aniso"))
+    assert [(pc.lobe, pc.p) for pc in got] == truth
+    for b, pc in enumerate(got):
+        rec = btf.reconstruct(pc.kd, pc.ks, pc.p, dirs[b], pc.basis, pc.coeffs, lobe=pc.lobe)
+        assert np.sqrt(np.mean((rec - Y[b]) ** 2)) < 1.0
+    phong_only = btf.compress_block(Y, W, valid, dirs, max_rank=4)
+    assert [pc.lobe for pc in phong_only] == [0, 0, 0]
+    assert phong_only[0].phong_rms > 2 * got[0].phong_rms  # a round lobe cannot follow the stretched one
+    # the lobe: 1 at h = n; across its sharp axis it falls faster than along the other
+    tilt = np.deg2rad(10.0)
+    hz, hs = np.cos(tilt), np.sin(tilt)
+    across = btf.anisotropic_lobe(hz, hs, 0.0, 16.0, 1)  # h tilted along t: the sharp direction of aniso_t
+    along = btf.anisotropic_lobe(hz, 0.0, hs, 16.0, 1)
+    assert btf.anisotropic_lobe(1.0, 0.0, 0.0, 16.0, 1) == 1.0
+    assert across == pytest.approx(hz ** (btf.ANISO_RATIO * 16.0)) and along == pytest.approx(hz ** 16.0)
+    with pytest.raises(ValueError):
+        btf.compress_block(Y, W, valid, dirs, lobes=("ward",))

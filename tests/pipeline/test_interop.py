@@ -31,16 +31,32 @@ SCRIPT = textwrap.dedent('''
         unit = lambda d: d / np.linalg.norm(d, axis=-1, keepdims=True)
         l = unit(g["samples/lamp_position"][m] - x)
         v = unit(g["samples/camera_position"][m] - x)
-        cos_nl = np.sum(n * l, -1)
+        cos_nl, cos_nv = np.sum(n * l, -1), np.sum(n * v, -1)
         nl = np.maximum(cos_nl, 0.0)[..., None]
-        rv = np.maximum(2 * cos_nl * np.sum(n * v, -1) - np.sum(l * v, -1), 0.0)[..., None]
+        rv = np.maximum(2 * cos_nl * cos_nv - np.sum(l * v, -1), 0.0)[..., None]
+        pe = float(g["phong/p"][p])
+        spec = rv ** pe
+        if "phong/diffuse" in g and int(g["phong/diffuse"][p]) == 1:  # coupled diffuse
+            ca, cb = np.clip(cos_nl, 0, 1), np.clip(cos_nv, 0, 1)
+            nl = nl * ((1 - (1 - ca / 2) ** 5) * (1 - (1 - cb / 2) ** 5) / (1 - 0.5 ** 5) ** 2)[..., None]
+        lobe = int(g["phong/lobe"][p]) if "phong/lobe" in g else 0
+        if lobe:  # anisotropic half-vector lobe about the patch frame's t (docs/stores.md)
+            h = unit(l + v)
+            t = g["patches/frame"][p, 0].astype(float)
+            tp = unit(t - np.sum(t * n, -1)[..., None] * n)
+            bp = np.cross(n, tp)
+            hz, ht, hb = np.sum(n * h, -1), np.sum(tp * h, -1), np.sum(bp * h, -1)
+            pt, pb = (4 * pe, pe) if a["lobes"][lobe] == "aniso_t" else (pe, 4 * pe)
+            e = (pt * ht ** 2 + pb * hb ** 2) / (ht ** 2 + hb ** 2)
+            spec = np.where(hz > 0, np.maximum(hz, 1e-300) ** e, 0.0)[..., None]
     else:
         th_l, ph_l, th_v, ph_v = np.deg2rad(g["samples/dirs"][p, m].astype(float))
         l = np.array([np.sin(th_l) * np.cos(ph_l), np.sin(th_l) * np.sin(ph_l), np.cos(th_l)])
         v = np.array([np.sin(th_v) * np.cos(ph_v), np.sin(th_v) * np.sin(ph_v), np.cos(th_v)])
         r = np.array([-l[0], -l[1], l[2]])
         nl, rv = max(l[2], 0.0), max(float(r @ v), 0.0)
-    I = (g["phong/kd"][p].astype(float) * nl + g["phong/ks"][p].astype(float) * rv ** float(g["phong/p"][p])
+        spec = rv ** float(g["phong/p"][p])
+    I = (g["phong/kd"][p].astype(float) * nl + g["phong/ks"][p].astype(float) * spec
          + g["pca/mean"][p].astype(float)
          + np.tensordot(g["pca/coeffs"][p, m, :k].astype(float), g["pca/basis"][p, :k].astype(float), 1))
     print(json.dumps({"m": m, "texture": I.tolist(), "mode": mode,
@@ -51,7 +67,17 @@ SCRIPT = textwrap.dedent('''
 def test_plain_zarr_reader_reconstructs_like_lightdome(inline_store, tmp_path):
     script = tmp_path / "reader.py"
     script.write_text(SCRIPT)
-    p = 5
+    st = BTFStore.open(inline_store)
+    lobes, diffuse = st.lobes(), st.diffuse_models()
+    # patches on an anisotropic lobe, on Phong, and on each diffuse model, where the store has them
+    picks = {int(np.flatnonzero(lobes == k)[0]) for k in (0, 1, 2) if (lobes == k).any()}
+    picks |= {int(np.flatnonzero(diffuse == k)[0]) for k in (0, 1) if (diffuse == k).any()}
+    assert (lobes != 0).any()  # the check covers the anisotropic formula
+    for p in sorted(picks):
+        _check_patch(inline_store, script, tmp_path, p)
+
+
+def _check_patch(inline_store, script, tmp_path, p):
     # -I: isolated mode, so neither the repository nor the editable install's path hooks leak in
     out = subprocess.run([sys.executable, "-I", str(script), inline_store, str(p)], capture_output=True,
                          text=True, timeout=120, cwd=tmp_path)

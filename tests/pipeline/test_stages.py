@@ -39,6 +39,8 @@ def test_fit_and_compression_reconstruct_the_observations(inline_store):
     assert set(np.unique(st.phong["diffuse"])) <= {0, 1}
     assert sum(q["diffuse_models"].values()) == q["patches_with_data"]
     assert st.attrs["diffuse_models"] == ["lambert", "coupled"]
+    assert set(np.unique(st.phong["lobe"])) <= {0, 1, 2} and st.attrs["lobes"] == ["phong", "aniso_t", "aniso_b"]
+    assert sum(q["lobes"].values()) == q["patches_with_data"]
 
 
 def test_patch_frames_are_orthonormal_and_consistent(inline_store):

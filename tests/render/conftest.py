@@ -40,13 +40,13 @@ def cyl_texel(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def cyl_texel_coupled(tmp_path_factory):
-    """``cyl_texel`` with every other patch on the coupled diffuse model."""
+    """``cyl_texel`` with every other patch on the coupled diffuse model and patches on every lobe."""
     from lightdome.render.btfdata import load_btf
 
     from .synth import write_store
 
     path = tmp_path_factory.mktemp("render-texel-coupled") / "cyltc.zarr"
-    write_store(path, phong_normals="texel", diffuse="alternate")
+    write_store(path, phong_normals="texel", diffuse="alternate", lobes="all")
     return load_btf(path)
 
 

@@ -31,7 +31,7 @@ def capture_poses():
 
 
 def write_store(path: str | Path, *, n_az: int = 12, n_h: int = 4, S: int = 8,
-                phong_normals: str = "patch", diffuse: str = "lambert") -> str:
+                phong_normals: str = "patch", diffuse: str = "lambert", lobes: str = "phong") -> str:
     import open3d as o3d
 
     verts, faces = cylinder_mesh()
@@ -103,6 +103,8 @@ def write_store(path: str | Path, *, n_az: int = 12, n_h: int = 4, S: int = 8,
         "phong/kd": kd, "phong/ks": ks, "phong/p": pexp,
         # "alternate": every other patch has the coupled diffuse model (core.btf.DIFFUSE_MODELS)
         "phong/diffuse": (np.arange(P) % 2 if diffuse == "alternate" else np.zeros(P)).astype(np.uint8),
+        # "all": patches on each of the three specular lobes in turn (core.btf.LOBES)
+        "phong/lobe": ((np.arange(P) // 2) % 3 if lobes == "all" else np.zeros(P)).astype(np.uint8),
         "pca/mean": np.zeros((P, S, S, 3), np.float16),
         "pca/basis": basis.astype(np.float16), "pca/rank": np.full(P, K, np.int16), "pca/coeffs": coeffs,
     })

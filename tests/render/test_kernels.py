@@ -11,7 +11,12 @@ import numpy as np
 import pytest
 
 from lightdome.core import interp, shading
-from lightdome.core.btf import coupled_diffuse, phong_factors_from_cosines
+from lightdome.core.btf import (
+    anisotropic_lobe,
+    coupled_diffuse,
+    half_vector_terms,
+    phong_factors_from_cosines,
+)
 from lightdome.core.conventions import normalize
 from lightdome.models.render_request import RenderRequest
 from lightdome.render import engine, kernels
@@ -102,7 +107,8 @@ def test_pixel_surface_flags_degenerate_faces():
 
 def _reference_shade(args) -> np.ndarray:
     """Vectorised numpy version of kernels.shade_pixels (same arguments), returning (N, 3)."""
-    (out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_ok, record, p_exp, diffuse, use_mean, coef, fade,
+    (out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_ok, record, p_exp, diffuse, lobe, t_ref, use_mean,
+     coef, fade,
      nl_patch, spec_patch, texel_phong, cof, rest_vn, def_vn, faces, deformed, cam, kind, lvec, lcol, falloff,
      lamp_distance, shadow) = args
     K = coef.shape[2]
@@ -141,6 +147,9 @@ def _reference_shade(args) -> np.ndarray:
             nl, rv = phong_factors_from_cosines(np.sum(tn * l, 1), nv, np.sum(l * v, 1))
             nl = np.where(diffuse[patch] == 1, nl * coupled_diffuse(nl, nv), nl)
             sp = rv ** p_exp[patch]
+            hv = half_vector_terms(l, v, tn, t_ref[code])
+            for li in (1, 2):
+                sp = np.where(lobe[patch] == li, anisotropic_lobe(*hv, p_exp[patch], li), sp)
         else:
             nl, sp = nl_patch[code, k], spec_patch[code, k]
         val = nl[:, None] * kd + sp[:, None] * ks + fade[code, k][:, None] * resid
@@ -161,9 +170,10 @@ def test_shade_pixels_matches_the_numpy_reference(monkeypatch, request, rasteriz
     got = args[0][args[1]]
     ref = _reference_shade(args)
     assert np.abs(ref).max() > 0.05  # the scene is lit
-    assert args[15].shape[2] > 0  # and the residual is part of it
-    if store == "cyl_texel_coupled":  # both diffuse models are among the shaded pixels' patches
+    assert args[17].shape[2] > 0  # and the residual is part of it
+    if store == "cyl_texel_coupled":  # both diffuse models and all three lobes are among the shaded patches
         assert set(np.unique(args[13][args[2]])) == {0, 1}
+        assert set(np.unique(args[14][args[2]])) == {0, 1, 2}
     np.testing.assert_allclose(got, ref, atol=2e-5, rtol=1e-4)
 
 

@@ -41,6 +41,11 @@ class PipelineParams(BaseModel):
                                       "radius, past the scan's noise (0: none, the default: on the simulated "
                                       "can it cost 0.4 dB undeformed; see docs/pipeline.md)")
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
+    lobes: list[Literal["phong", "aniso"]] = Field(
+        default_factory=lambda: ["phong", "aniso"], min_length=1, max_length=2,
+        description="candidate specular lobes, one chosen per patch by least squares: 'phong' (max(r·v,0)^p, "
+                    "the paper's) and 'aniso' (half-vector lobes 4× sharper across the patch's t or b axis, "
+                    "for fibres, weaves and brushed metal); ['phong'] is the paper's model")
     exponents: list[float] = Field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64, 128],
                                    min_length=1, description="candidate Phong exponents (one chosen per patch)")
     diffuse: list[Literal["lambert", "coupled"]] = Field(

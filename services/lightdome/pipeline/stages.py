@@ -217,6 +217,7 @@ def prepare(spec: dict, progress: Progress = _noop) -> dict:
         "phong_normals": PHONG_NORMALS,
         "diffuse_models": list(btfmath.DIFFUSE_MODELS),
         "diffuse_formula": btfmath.COUPLED_FORMULA,
+        "lobes": list(btfmath.LOBES), "lobe_formula": btfmath.LOBE_FORMULA,
     })
     store.write_array("poses/measured", cap.measured_poses())
     # where the camera and the lamp were, in the object frame, for every sample: a reader of the store
@@ -1002,11 +1003,16 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     tnl = np.zeros((Pb, M, T), np.float32)
     trv = np.zeros((Pb, M, T), np.float32)
     tnv = np.zeros((Pb, M, T), np.float32)  # n·v, for the coupled diffuse model
+    # the half vector's n·h and components along each texel's tangent axes, for the anisotropic lobes
+    thz, tht, thb = (np.zeros((Pb, M, T), np.float32) for _ in range(3))
     dirs = np.zeros((Pb, M, 4), np.float32)
     excl = np.zeros((Pb, len(EXCLUSION_KINDS)), np.int64)
     x = pos.reshape(-1, 3)
     n = nrm.reshape(-1, 3)
     hasf = has.reshape(-1)
+    t_ref = np.repeat(frame[:, 0], T, axis=0)  # the patch frame's t at each of its texels
+    t_tan = normalize(t_ref - np.sum(t_ref * n, 1)[:, None] * n)
+    b_tan = np.cross(n, t_tan)
     spacing = max(float(np.median(np.linalg.norm(np.diff(pos, axis=1), axis=2))), 0.05)
     eps = 0.02 * spacing  # shadow-ray start off the surface
     occl_tol = 2.0 * spacing  # a camera ray may hit a neighbouring facet of a noisy scan this much earlier
@@ -1022,6 +1028,10 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
         tnl[:, m] = f_nl.reshape(Pb, T)
         trv[:, m] = f_rv.reshape(Pb, T)
         tnv[:, m] = nv.reshape(Pb, T)
+        hvec = normalize(ldir + vdir)
+        thz[:, m] = np.sum(n * hvec, 1).reshape(Pb, T)
+        tht[:, m] = np.sum(t_tan * hvec, 1).reshape(Pb, T)
+        thb[:, m] = np.sum(b_tan * hvec, 1).reshape(Pb, T)
         # local directions of the whole patch (at its centre)
         tl, pl = local_angles(frame, normalize(L_o - centre))
         tv, pv = local_angles(frame, normalize(c_o - centre))
@@ -1070,7 +1080,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
             remaining &= ~mk
         Y[:, m] = col.reshape(Pb, T, 3)
         W[:, m] = ok.reshape(Pb, T)
-    return Y, W, dirs, excl, has, (tnl, trv, tnv)
+    return Y, W, dirs, excl, has, (tnl, trv, tnv, thz, tht, thb)
 
 
 def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
@@ -1094,6 +1104,7 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
     out = {
         "phong/kd": np.zeros((Pb, S, S, C), np.float32), "phong/ks": np.zeros((Pb, S, S, C), np.float32),
         "phong/p": np.zeros(Pb, np.float32), "phong/diffuse": np.zeros(Pb, np.uint8),
+        "phong/lobe": np.zeros(Pb, np.uint8),
         "pca/basis": np.zeros((Pb, K, S, S, C), np.float16),
         "pca/rank": np.zeros(Pb, np.int16), "pca/coeffs": np.zeros((Pb, M, K), np.float32),
         "samples/dirs": dirs, "samples/valid": valid, "samples/filled": np.zeros((Pb, M), bool),
@@ -1118,12 +1129,14 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
                                      terms=tuple(t[idx] for t in terms) if texel_phong else None,
                                      ks_per=params.get("ks_per", "texel"),
                                      refit_outliers=params.get("refit_without_outliers", True),
-                                     diffuse=tuple(params.get("diffuse", ("lambert",))))
+                                     diffuse=tuple(params.get("diffuse", ("lambert",))),
+                                     lobes=tuple(params.get("lobes", ("phong",))))
         for i, pc in zip(idx, pcs, strict=True):
             out["phong/kd"][i] = pc.kd.reshape(S, S, C)
             out["phong/ks"][i] = pc.ks.reshape(S, S, C)
             out["phong/p"][i] = pc.p
             out["phong/diffuse"][i] = pc.diffuse
+            out["phong/lobe"][i] = pc.lobe
             out["pca/rank"][i] = pc.rank
             out["pca/basis"][i, :pc.rank] = pc.basis.reshape(pc.rank, S, S, C).astype(np.float16)
             if pc.rank:
@@ -1215,6 +1228,7 @@ def quality_report(store: BTFStore) -> dict:
         # patches (with data) per diffuse model the fit chose
         "diffuse_models": {name: int(np.sum(used & (store.diffuse_models() == i)))
                            for i, name in enumerate(btfmath.DIFFUSE_MODELS)},
+        "lobes": {name: int(np.sum(used & (store.lobes() == i))) for i, name in enumerate(btfmath.LOBES)},
         "alignment": alignment,
         "silhouette_iou": st.get("silhouettes", {}).get("silhouette_iou"),
         "hull_iou": al.get("hull_iou"),

@@ -42,6 +42,7 @@ class BTFData:
     ks: np.ndarray
     p_exp: np.ndarray  # (P,)
     diffuse: np.ndarray  # (P,) int64: each patch's diffuse model (core.btf.DIFFUSE_MODELS; 0 Lambert)
+    lobe: np.ndarray  # (P,) int64: each patch's specular lobe (core.btf.LOBES; 0 Phong)
     mean: np.ndarray  # (P, S, S, 3) float32
     basis: np.ndarray  # (P, K, S, S, 3) float32
     rank: np.ndarray  # (P,)
@@ -73,6 +74,7 @@ class BTFData:
         self.texel_ok = np.ascontiguousarray(self.texel_ok, bool)
         self.p_exp = np.ascontiguousarray(self.p_exp, np.float64)
         self.diffuse = np.ascontiguousarray(self.diffuse, np.int64)
+        self.lobe = np.ascontiguousarray(self.lobe, np.int64)
         self.faces = np.ascontiguousarray(self.faces, np.int64)
         self.vertices = np.ascontiguousarray(self.vertices, np.float64)
         self.face_patch = np.ascontiguousarray(self.face_patch, np.int64)
@@ -284,7 +286,7 @@ def load_btf(url: str | Path, name: str | None = None) -> BTFData:
         name=name or Path(str(url)).name.removesuffix(".zarr"), url=str(url), attrs=a,
         vertices=vertices, faces=faces, face_patch=face_patch, texel_face=texel_face, texel_bary=texel_bary,
         texel_ok=texel_ok, texel_normal=np.asarray(layout["texel_normal"], np.float64), frame=frame, centre=centre, centre_face=tf, centre_bary=tb,
-        kd=kd, ks=ks, p_exp=np.asarray(ph["p"], np.float64), diffuse=ph["diffuse"], mean=mean, basis=basis,
+        kd=kd, ks=ks, p_exp=np.asarray(ph["p"], np.float64), diffuse=ph["diffuse"], lobe=ph["lobe"], mean=mean, basis=basis,
         rank=np.asarray(g["pca/rank"][...], np.int64), coeffs=np.asarray(g["pca/coeffs"][...], np.float32),
         valid=np.asarray(store.valid, bool), dirs=np.asarray(store.dirs, np.float64))
 

@@ -235,6 +235,13 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     if coupled.any():  # per-patch Phong: the coupled diffuse model's shape at the patch centre
         nl = np.where(coupled[:, None], nl * btfmath.coupled_diffuse(nl, v_loc_l[..., 2]), nl)
     spec = rv ** data.p_exp[vis][:, None]
+    lobes = data.lobe[vis]
+    if lobes.any():  # per-patch Phong: the anisotropic lobes from the half vector in the patch frame
+        h = normalize(l_loc + v_loc_l)
+        for li in set(lobes.tolist()) - {0}:
+            sel = lobes == li
+            spec[sel] = btfmath.anisotropic_lobe(h[sel, :, 2], h[sel, :, 0], h[sel, :, 1],
+                                                 data.p_exp[vis][sel][:, None], li)
     if req.options.model_only:
         coef = np.zeros((len(vis), L, 0))
     else:
@@ -272,7 +279,8 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     flat_image = image.reshape(-1, 3)
     kernels.shade_pixels(
         flat_image, pix, p, p_local, ij, x_def, bary, f, flags,
-        S, data.texel_ok.reshape(P, SS), data.texel_record, data.p_exp, data.diffuse,
+        S, data.texel_ok.reshape(P, SS), data.texel_record, data.p_exp, data.diffuse, data.lobe,
+        np.ascontiguousarray(frames[:, 0]),
         data.mean_nonzero and not req.options.model_only,
         np.ascontiguousarray(coef, np.float64), np.ascontiguousarray(fade), np.ascontiguousarray(nl),
         np.ascontiguousarray(spec), data.texel_phong, cof, data.vertex_normal, def_vn, data.faces, deformed,

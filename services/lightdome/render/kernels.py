@@ -29,6 +29,7 @@ BACK = 4  # the pixel sees the back of its patch (face and patch both turn away 
 DISTANT, POINT = 0, 1
 FALLOFF_CODES = {"none": 0, "inverse": 1, "inverse_square": 2}
 COUPLED_NORM = 1.0 / (1.0 - 0.5 ** 5) ** 2  # core.btf._COUPLED_NORM
+ANISO_RATIO = 4.0  # core.btf.ANISO_RATIO
 
 
 @njit(cache=True, nogil=True)
@@ -189,10 +190,28 @@ def _coupled(nl, nv):
     return (1.0 - (1.0 - 0.5 * a) ** 5) * (1.0 - (1.0 - 0.5 * b) ** 5) * COUPLED_NORM
 
 
+@njit(cache=True, nogil=True)
+def _aniso(h0, h1, h2, n0, n1, n2, t0, t1, t2, p, lobe):
+    """core.btf.anisotropic_lobe for one (unnormalised) half vector, unit normal and tangent reference."""
+    h0, h1, h2 = _unit(h0, h1, h2)
+    hz = h0 * n0 + h1 * n1 + h2 * n2
+    if hz <= 0.0:
+        return 0.0
+    tn = t0 * n0 + t1 * n1 + t2 * n2
+    a0, a1, a2 = _unit(t0 - tn * n0, t1 - tn * n1, t2 - tn * n2)
+    b0, b1, b2 = _cross(n0, n1, n2, a0, a1, a2)
+    ht = h0 * a0 + h1 * a1 + h2 * a2
+    hb = h0 * b0 + h1 * b1 + h2 * b2
+    pt, pb = (ANISO_RATIO * p, p) if lobe == 1 else (p, ANISO_RATIO * p)
+    tang = ht * ht + hb * hb
+    e = (pt * ht * ht + pb * hb * hb) / tang if tang > 1e-12 else 0.5 * (pt + pb)
+    return math.exp(e * math.log(hz))
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
-def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_ok, record, p_exp, diffuse, use_mean,
-                 coef, fade, nl_patch, spec_patch, texel_phong, cof, rest_vn, def_vn, faces, deformed, cam,
-                 kind, lvec, lcol, falloff, lamp_distance, shadow):
+def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_ok, record, p_exp, diffuse, lobe,
+                 t_ref, use_mean, coef, fade, nl_patch, spec_patch, texel_phong, cof, rest_vn, def_vn, faces,
+                 deformed, cam, kind, lvec, lcol, falloff, lamp_distance, shadow):
     """The lamp sum of every object pixel, written into ``out`` (H·W, 3) float32 at ``pix``.
 
     Per pixel: four bilinear taps of the patch grid (renormalised over the texels on the surface) of the
@@ -201,7 +220,8 @@ def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_o
     a dozen scattered ones) —, the residual ``mean + Σ_k c_k E_k`` (``coef`` (C, L, K) per (patch, side)
     ``code`` and lamp, faded by ``fade`` (C, L) at the horizon), plus Phong: per patch (``nl_patch``,
     ``spec_patch`` (C, L), the diffuse model included) or, for ``texel_phong`` stores, per pixel with
-    the interpolated texel normal and the patch's ``diffuse`` model (P,) (1: coupled, core.btf)
+    the interpolated texel normal, the patch's ``diffuse`` model (P,) (1: coupled, core.btf) and its
+    specular ``lobe`` (P,) (0 Phong; 1, 2 anisotropic about ``t_ref`` (C, 3), the (deformed) patch frame's t)
     (deformed: turned by the patch's normal map ``cof`` and the smallest rotation from the rest to the
     deformed vertex normal), times falloff · intensity · colour (``lcol``) · ``shadow`` (N, L); 8-bit
     units in, 1.0 = 255 out.
@@ -296,7 +316,11 @@ def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_o
                 nl = max(nl, 0.0)
                 if diffuse[p] == 1:
                     nl *= _coupled(nl, nv)
-                sp = math.pow(rv, p_exp[p]) if rv > 0.0 else 0.0
+                if lobe[p] == 0:
+                    sp = math.pow(rv, p_exp[p]) if rv > 0.0 else 0.0
+                else:
+                    sp = _aniso(lx0 + vx0, lx1 + vx1, lx2 + vx2, tn0, tn1, tn2, t_ref[c, 0], t_ref[c, 1],
+                                t_ref[c, 2], p_exp[p], lobe[p])
             else:
                 nl = nl_patch[c, l]
                 sp = spec_patch[c, l]

@@ -17,8 +17,9 @@ from functools import cached_property
 import numpy as np
 import zarr
 
+from lightdome.core.btf import half_vector_terms, texel_phong_factors
 from lightdome.core.btf import reconstruct as _reconstruct
-from lightdome.core.btf import texel_phong_factors
+from lightdome.core.conventions import normalize
 from lightdome.stores.capture import software_versions
 
 BTF_VERSION = 1
@@ -91,6 +92,7 @@ class BTFStore:
             "phong/ks": ((P, S, S, 3), "float32", 0),
             "phong/p": ((P,), "float32", 0),
             "phong/diffuse": ((P,), "uint8", 0),
+            "phong/lobe": ((P,), "uint8", 0),
             "pca/mean": ((P, S, S, 3), "float16", 0),
             "pca/basis": ((P, K, S, S, 3), "float16", 0),
             "pca/rank": ((P,), "int16", 0),
@@ -209,7 +211,14 @@ class BTFStore:
         """kd, ks (P,S,S,3), p (P,) and diffuse (P,): each patch's diffuse model, an index into
         ``lightdome.core.btf.DIFFUSE_MODELS`` (0, Lambert, for stores written before it existed)."""
         return {"kd": self._a("phong/kd"), "ks": self._a("phong/ks"), "p": self._a("phong/p"),
-                "diffuse": self.diffuse_models()}
+                "diffuse": self.diffuse_models(), "lobe": self.lobes()}
+
+    def lobes(self) -> np.ndarray:
+        """(P,) int: each patch's specular lobe, an index into ``lightdome.core.btf.LOBES`` (all Phong in
+        stores without ``phong/lobe``)."""
+        if self.has("phong/lobe"):
+            return self._a("phong/lobe").astype(np.int64)
+        return np.zeros(self.n_patches, np.int64)
 
     def diffuse_models(self) -> np.ndarray:
         """(P,) int: each patch's diffuse model (all Lambert in stores without ``phong/diffuse``)."""
@@ -239,6 +248,7 @@ class BTFStore:
         ks = np.asarray(g["phong/ks"][p])
         pe = float(g["phong/p"][p])
         diffuse = int(g["phong/diffuse"][p]) if "phong/diffuse" in g else 0
+        lobe = int(g["phong/lobe"][p]) if "phong/lobe" in g else 0
         mean = np.asarray(g["pca/mean"][p], dtype=np.float64)
         basis = np.asarray(g["pca/basis"][p, :k], dtype=np.float64)
         dirs = np.asarray(g["samples/dirs"][p, m])
@@ -251,7 +261,12 @@ class BTFStore:
             cam = np.atleast_2d(np.asarray(g["samples/camera_position"][m], np.float64))
             lamp = np.atleast_2d(np.asarray(g["samples/lamp_position"][m], np.float64))
             terms = texel_phong_factors(pos[None], nrm[None], cam[:, None, None], lamp[:, None, None])
-        return _reconstruct(kd, ks, pe, dirs, basis, coeffs, mean, terms, diffuse)
+            if lobe:
+                t_ref = np.asarray(g["patches/frame"][p, 0], np.float64)
+                v = normalize(cam[:, None, None] - pos[None])
+                l = normalize(lamp[:, None, None] - pos[None])  # noqa: E741
+                terms = (*terms, *half_vector_terms(l, v, nrm[None], t_ref))
+        return _reconstruct(kd, ks, pe, dirs, basis, coeffs, mean, terms, diffuse, lobe)
 
     def blocks_done(self) -> np.ndarray:
         return self._a("blocks/done") if self.has("blocks/done") else np.zeros(0, bool)
