@@ -67,3 +67,15 @@ def rasterizer():
     from lightdome.render.raster import shared_rasterizer
 
     return shared_rasterizer()
+
+
+@pytest.fixture(scope="session")
+def cyl_lobes(tmp_path_factory):
+    """The cylinder of ``cyl`` (patch Phong, Lambert), its patches on each of the three specular lobes."""
+    from lightdome.render.btfdata import load_btf
+
+    from .synth import write_store
+
+    path = tmp_path_factory.mktemp("render-lobes") / "cyll.zarr"
+    write_store(path, lobes="all")
+    return load_btf(path)

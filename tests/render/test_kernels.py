@@ -195,3 +195,32 @@ def test_shepard_coefficients_match_core_interp():
         got = kernels.shepard_coefficients(emb, valid, coeffs, vis, q, k, 4, 1e-9)
         np.testing.assert_allclose(got, ref, atol=1e-9)
     np.testing.assert_allclose(got[5, 1], coeffs[vis[5], np.flatnonzero(valid[vis[5]])[0], :4], atol=1e-6)
+
+
+def test_patch_phong_specular_factors_follow_the_lobe_of_each_patch(monkeypatch, rasterizer, cyl, cyl_lobes):
+    """Patch Phong (the engine, not the kernel, computes the per-patch factors): a patch on an anisotropic
+    lobe gets core.btf.anisotropic_lobe of the half vector in its frame; Phong patches get max(r·v, 0)^p,
+    the same as in a store without lobes."""
+    from lightdome.core import btf as btfmath
+
+    req = _req([], "none")
+    base = _captured(monkeypatch, "shade_pixels", cyl, req, rasterizer)
+    args = _captured(monkeypatch, "shade_pixels", cyl_lobes, req, rasterizer)
+    patch, code, spec, lobe = args[2], args[3], args[20], args[14]
+    assert set(np.unique(lobe[patch])) == {0, 1, 2}
+    cam = np.asarray(req.camera.position, float)
+    for n in np.unique(code, return_index=True)[1]:  # one pixel per (patch, side)
+        p, c = patch[n], code[n]
+        if args[8][n] & kernels.BACK:
+            continue
+        F, x = cyl_lobes.frame[p], cyl_lobes.centre[p]
+        for k, li in enumerate(req.lights):
+            ldir = normalize(np.asarray(li.position, float) - x) if li.position is not None \
+                else normalize(np.asarray(li.direction, float))
+            l_loc, v_loc = F @ ldir, F @ normalize(cam - x)
+            h = normalize(l_loc + v_loc)
+            if lobe[p] == 0:
+                assert spec[c, k] == pytest.approx(base[20][c, k], abs=1e-12)
+            else:
+                want = btfmath.anisotropic_lobe(h[2], h[0], h[1], cyl_lobes.p_exp[p], int(lobe[p]))
+                assert spec[c, k] == pytest.approx(float(want), rel=1e-9, abs=1e-12)
