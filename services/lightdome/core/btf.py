@@ -108,14 +108,6 @@ def specular_term(lobe: int, p: float, rv, hv=None) -> np.ndarray:
     return anisotropic_lobe(*hv, p, lobe)
 
 
-def diffuse_factor(model: int, nl, nv) -> np.ndarray:
-    """The regressor of kd: max(n·l, 0) (model 0, Lambert) or max(n·l, 0)·D(n·l, n·v) (1, coupled)."""
-    f = np.maximum(np.asarray(nl, np.float64), 0.0)
-    if DIFFUSE_MODELS[int(model)] == "coupled":
-        f = f * coupled_diffuse(nl, nv)
-    return f
-
-
 def unit_from_local(theta_deg, phi_deg) -> np.ndarray:
     """Unit vector(s) (..., 3) in the patch frame for local (θ, φ) in degrees (n = +z)."""
     th, ph = np.deg2rad(theta_deg), np.deg2rad(phi_deg)
@@ -242,10 +234,8 @@ def _half_vector_factors(dirs: np.ndarray, terms, T: int) -> tuple[np.ndarray, n
         if len(terms) < 6:
             raise ValueError("an anisotropic lobe needs terms = (nl, rv, nv, n·h, h_t, h_b)")
         return tuple(np.ascontiguousarray(np.asarray(t, np.float64).transpose(0, 2, 1)) for t in terms[3:6])
-    dirs = np.asarray(dirs, np.float64)
-    h = normalize(unit_from_local(dirs[..., 0], dirs[..., 1]) + unit_from_local(dirs[..., 2], dirs[..., 3]))
-    B, M = dirs.shape[:2]
-    return tuple(np.broadcast_to(h[..., k][:, None, :], (B, T, M)) for k in (2, 0, 1))
+    B, M = np.shape(dirs)[:2]
+    return tuple(np.broadcast_to(c[:, None, :], (B, T, M)) for c in _local_half_vector(dirs))
 
 
 def fit_phong_batch(Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray, rvt: np.ndarray, exponents=DEFAULT_EXPONENTS,
@@ -512,9 +502,9 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     kd = ks = None
     p = best_sse = np.zeros(B)
     model = np.full(B, models[0], np.int64)
+    regressors = {mi: _with_diffuse(nl_lambert, nvt, mi) for mi in models}  # kd's, per diffuse model
     for mi in models:
-        kd_m, ks_m, p_m, sse_m = fit_phong_batch(Yt, Wt, _with_diffuse(nl_lambert, nvt, mi), rvt, exponents,
-                                                 ks_per=ks_per)
+        kd_m, ks_m, p_m, sse_m = fit_phong_batch(Yt, Wt, regressors[mi], rvt, exponents, ks_per=ks_per)
         if kd is None:
             kd, ks, p, best_sse = kd_m, ks_m, p_m, sse_m
             continue
@@ -526,7 +516,7 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     # each patch's own diffuse regressor from here on (prediction, refit, PCA)
     nlt = nl_lambert
     for mi in set(model.tolist()) - {0}:
-        nlt = np.where((model == mi)[:, None, None], _with_diffuse(nl_lambert, nvt, mi), nlt)
+        nlt = np.where((model == mi)[:, None, None], regressors[mi], nlt)
     lobe = np.zeros(B, np.int64)
     spec = rvt ** p[:, None, None]  # (B, T, M) each patch's specular regressor
     bad = set(lobes) - {"phong", "aniso"}

@@ -1011,8 +1011,6 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     n = nrm.reshape(-1, 3)
     hasf = has.reshape(-1)
     t_ref = np.repeat(frame[:, 0], T, axis=0)  # the patch frame's t at each of its texels
-    t_tan = normalize(t_ref - np.sum(t_ref * n, 1)[:, None] * n)
-    b_tan = np.cross(n, t_tan)
     spacing = max(float(np.median(np.linalg.norm(np.diff(pos, axis=1), axis=2))), 0.05)
     eps = 0.02 * spacing  # shadow-ray start off the surface
     occl_tol = 2.0 * spacing  # a camera ray may hit a neighbouring facet of a noisy scan this much earlier
@@ -1028,10 +1026,8 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
         tnl[:, m] = f_nl.reshape(Pb, T)
         trv[:, m] = f_rv.reshape(Pb, T)
         tnv[:, m] = nv.reshape(Pb, T)
-        hvec = normalize(ldir + vdir)
-        thz[:, m] = np.sum(n * hvec, 1).reshape(Pb, T)
-        tht[:, m] = np.sum(t_tan * hvec, 1).reshape(Pb, T)
-        thb[:, m] = np.sum(b_tan * hvec, 1).reshape(Pb, T)
+        for dst, term in zip((thz, tht, thb), btfmath.half_vector_terms(ldir, vdir, n, t_ref), strict=True):
+            dst[:, m] = term.reshape(Pb, T)
         # local directions of the whole patch (at its centre)
         tl, pl = local_angles(frame, normalize(L_o - centre))
         tv, pv = local_angles(frame, normalize(c_o - centre))
