@@ -183,3 +183,85 @@ def test_store_still_being_written_is_409(stores_dir, tmp_path):
         assert c.get("/v1/objects").json()["objects"][0]["status"] == "running"
         r = c.post("/v1/objects/busy/renders", json=BODY)
         assert r.status_code == 409 and "running" in r.text
+
+
+def test_alpha_png_carries_the_object_mask(client):
+    import cv2
+
+    plain = client.post("/v1/objects/cyl/renders", json=BODY)
+    r = client.post("/v1/objects/cyl/renders?alpha=true", json=BODY)
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    rgba = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    rgb = cv2.imdecode(np.frombuffer(plain.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert rgb.shape == (48, 64, 3) and rgba.shape == (48, 64, 4)  # RGB stays the default
+    assert np.array_equal(rgba[..., :3], rgb)
+    a = rgba[..., 3]
+    assert set(np.unique(a)) == {0, 255}
+    # the alpha is the engine's geometric mask: the same as the npy's fourth channel
+    npy = np.load(io.BytesIO(client.post("/v1/objects/cyl/renders?format=npy&alpha=1", json=BODY).content))
+    assert npy.shape == (48, 64, 4) and set(np.unique(npy[..., 3])) == {0.0, 1.0}
+    assert np.array_equal(npy[..., 3] == 1.0, a == 255)
+    # background pixels far from the silhouette are black, object pixels mostly lit
+    assert rgb[a == 0].mean() < rgb[a == 255].mean()
+    exr = client.post("/v1/objects/cyl/renders?format=exr&alpha=true", json=BODY)
+    assert exr.status_code == 200 and b"A\0" in exr.content[:400]
+
+
+def _coverage(header: str) -> dict:
+    out = {}
+    for part in header.split(";"):
+        k, _, v = part.strip().partition("=")
+        out[k] = v
+    return out
+
+
+def test_coverage_header_from_the_captured_positions(stores_dir, tmp_path):
+    """A store with samples/camera_position and samples/lamp_position (as the pipeline writes): the header's
+    angles are the exact distances to the nearest captured direction."""
+    import shutil
+
+    from lightdome.core.conventions import lamp_direction, object_rotation
+    from lightdome.stores.btf import BTFStore
+
+    from .synth import CAMERA_DISTANCE, LAMP_DISTANCE, capture_poses
+
+    shutil.copytree(stores_dir / "cyl.zarr", tmp_path / "cov.zarr")
+    poses = capture_poses()  # α every 30°, β = 0, λ 0° and 45°
+    Rs = [object_rotation(a, b, g) for a, b, g, _ in poses]
+    st = BTFStore.open(str(tmp_path / "cov.zarr"), mode="r+")
+    st.write_array("samples/camera_position", np.array([R.T @ [0, 0, CAMERA_DISTANCE] for R in Rs]))
+    st.write_array("samples/lamp_position",
+                   np.array([R.T @ (LAMP_DISTANCE * lamp_direction(p[3])) for R, p in zip(Rs, poses, strict=True)]))
+    body = json.loads(json.dumps(BODY))
+    body["deformation"] = []
+    az = np.deg2rad(15.0)  # halfway between the captured α = 0° and 30° on the equator
+    body["camera"]["position"] = [400 * np.sin(az), 0.0, 400 * np.cos(az)]
+    body["lights"] = [{"direction": [0.0, 1.0, 0.0]},  # straight above: 90° from every captured lamp
+                      {"position": (LAMP_DISTANCE * lamp_direction(45.0)).tolist()}]  # a captured one (α = 0)
+    with TestClient(create_app(RenderSettings(stores_dir=str(tmp_path)))) as c:
+        r = c.post("/v1/objects/cov/renders", json=body)
+        assert r.status_code == 200
+        cov = _coverage(r.headers["x-lightdome-coverage"])
+        assert float(cov["view"]) == pytest.approx(15.0, abs=0.05)
+        light = [float(x) for x in cov["light"].split(",")]
+        assert light[0] == pytest.approx(90.0, abs=0.05) and light[1] == pytest.approx(0.0, abs=0.05)
+        pair = [float(x) for x in cov["pair"].split(",")]
+        assert pair[0] == pytest.approx(90.0, abs=0.05) and pair[1] == pytest.approx(15.0, abs=0.05)
+        assert cov["threshold"] == "25" and cov["outside"] == "true"
+        body["lights"] = body["lights"][1:]  # the captured lamp alone: inside
+        cov = _coverage(c.post("/v1/objects/cov/renders", json=body).headers["x-lightdome-coverage"])
+        assert cov["outside"] == "false" and cov["light"] == "0.0"
+        assert "X-Lightdome-Coverage" in r.headers["access-control-expose-headers"]
+
+
+def test_coverage_header_without_captured_positions(client):
+    """Older stores (no samples/*_position): the directions come from samples/dirs through the patch frames."""
+    body = json.loads(json.dumps(BODY))
+    body["camera"]["position"] = [0.0, 0.0, 400.0]  # the captured view of α = 0
+    body["lights"] = [{"direction": [0.0, 0.0, 1.0]}]  # the lamp at the camera (λ = 0), captured too
+    cov = _coverage(client.post("/v1/objects/cyl/renders", json=body).headers["x-lightdome-coverage"])
+    assert float(cov["view"]) < 3.0 and float(cov["light"]) < 3.0 and cov["outside"] == "false"
+    body["camera"]["position"] = [0.0, 400.0, 1.0]  # from straight above: the capture never looked there
+    body["camera"]["up"] = [0.0, 0.0, -1.0]
+    cov = _coverage(client.post("/v1/objects/cyl/renders", json=body).headers["x-lightdome-coverage"])
+    assert float(cov["view"]) > 80.0 and cov["outside"] == "true"

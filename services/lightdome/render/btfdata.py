@@ -19,7 +19,7 @@ from lightdome.core import interp, shading
 from lightdome.core.deform import reference_bbox
 from lightdome.stores.btf import BTFStore, NotABTFStore
 
-__all__ = ["BTFData", "StoreCache", "NotABTFStore", "load_btf"]
+__all__ = ["BTFData", "Coverage", "StoreCache", "NotABTFStore", "captured_directions", "coverage", "load_btf"]
 
 
 @dataclass
@@ -174,11 +174,85 @@ class BTFData:
                 self._rest_scene = ray_scene(self.vertices, self.faces)
             return self._rest_scene
 
+    def captured_directions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(view (M, 3), light (M, 3)): unit directions, in the object frame, from the object frame's origin
+        towards the camera and the lamp of every captured sample; read once (:func:`captured_directions`)."""
+        with self._lock:
+            if getattr(self, "_captured", None) is None:
+                self._captured = captured_directions(self)
+            return self._captured
+
     def delaunay(self) -> interp.DelaunayCache:
         with self._lock:
             if self._delaunay is None:
                 self._delaunay = interp.DelaunayCache(self.embedded, self.valid)
             return self._delaunay
+
+
+def captured_directions(data: BTFData) -> tuple[np.ndarray, np.ndarray]:
+    """Unit directions (view (M, 3), light (M, 3)) in the object frame from its origin towards the camera and
+    the lamp of each of the store's M samples: ``samples/camera_position`` and ``samples/lamp_position``
+    (the pipeline writes them from each frame's measured pose). Stores without them: the mean over patches
+    of each sample's ``samples/dirs`` turned out of the patch frame into the object frame."""
+    from lightdome.core.conventions import direction_from_local, normalize
+
+    try:
+        g = BTFStore.open(data.url).group
+        if "samples/camera_position" in g and "samples/lamp_position" in g:
+            cam = np.asarray(g["samples/camera_position"][...], np.float64).reshape(-1, 3)
+            lamp = np.asarray(g["samples/lamp_position"][...], np.float64).reshape(-1, 3)
+            return normalize(cam), normalize(lamp)
+    except (FileNotFoundError, KeyError, ValueError, NotABTFStore):
+        pass
+    frame = data.frame[:, None]  # (P, 1, 3, 3) rows t, b, n
+    light = direction_from_local(frame, data.dirs[..., 0], data.dirs[..., 1]).mean(axis=0)
+    view = direction_from_local(frame, data.dirs[..., 2], data.dirs[..., 3]).mean(axis=0)
+    return normalize(view), normalize(light)
+
+
+@dataclass
+class Coverage:
+    """How far a request's directions lie from the captured ones (degrees, object frame): ``view`` from the
+    camera direction to the nearest captured view direction, ``light[i]`` from lamp i's direction to the
+    nearest captured lamp direction, ``pair[i]`` to the nearest captured (lamp, view) pair (the larger of
+    the two angles, minimised over the samples)."""
+
+    view: float
+    light: list[float]
+    pair: list[float]
+    threshold: float
+
+    @property
+    def outside(self) -> bool:
+        return max([self.view, *self.light, *self.pair]) > self.threshold
+
+    def header(self) -> str:
+        """``view=…; light=…,…; pair=…,…; threshold=…; outside=true|false`` (the X-Lightdome-Coverage header)."""
+        f = ",".join
+        return (f"view={self.view:.1f}; light={f(f'{x:.1f}' for x in self.light)}; "
+                f"pair={f(f'{x:.1f}' for x in self.pair)}; threshold={self.threshold:g}; "
+                f"outside={'true' if self.outside else 'false'}")
+
+
+def coverage(view_dirs: np.ndarray, light_dirs: np.ndarray, request, threshold_deg: float) -> Coverage:
+    """:class:`Coverage` of a :class:`~lightdome.models.render_request.RenderRequest` against captured unit
+    directions (:func:`captured_directions`). The request's view direction is from the object frame's origin
+    to the camera; a point lamp's from the origin to its position; a distant lamp's its ``direction``. The
+    undeformed object frame: a deformation is not accounted for."""
+    from lightdome.core.conventions import normalize
+
+    def angles(d: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        return np.degrees(np.arccos(np.clip(dirs @ d, -1.0, 1.0)))
+
+    v = normalize(np.asarray(request.camera.position, np.float64))
+    to_view = angles(v, view_dirs)
+    light, pair = [], []
+    for li in request.lights:
+        d = normalize(np.asarray(li.position if li.position is not None else li.direction, np.float64))
+        to_light = angles(d, light_dirs)
+        light.append(float(to_light.min()))
+        pair.append(float(np.maximum(to_light, to_view).min()))
+    return Coverage(view=float(to_view.min()), light=light, pair=pair, threshold=float(threshold_deg))
 
 
 def ray_scene(vertices: np.ndarray, faces: np.ndarray):

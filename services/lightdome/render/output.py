@@ -1,4 +1,9 @@
-"""Image encodings of a render: PNG (8-bit, default), OpenEXR (float32) and .npy (float32)."""
+"""Image encodings of a render: PNG (8-bit, default), OpenEXR (float32) and .npy (float32).
+
+Each can carry the render's coverage as an alpha channel (``alpha``: the engine's object mask): PNG
+becomes RGBA with A = 255 on object pixels and 0 on background, .npy (H, W, 4) and EXR gain a channel A
+with 1.0 / 0.0. Without it the image is RGB, as before.
+"""
 
 from __future__ import annotations
 
@@ -20,18 +25,29 @@ def to_uint8(image: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(img * scale), 0, 255).astype(np.uint8)
 
 
-def encode(image: np.ndarray, fmt: str) -> bytes:
-    """Bytes of ``image`` (H, W, 3) float32 linear RGB in format ``fmt`` (png, exr, npy)."""
+def encode(image: np.ndarray, fmt: str, alpha: np.ndarray | None = None) -> bytes:
+    """Bytes of ``image`` (H, W, 3) float32 linear RGB in format ``fmt`` (png, exr, npy); with ``alpha``
+    ((H, W) bool, True on object pixels) a fourth channel A: 255 / 0 in the PNG, 1.0 / 0.0 in .npy and EXR."""
+    if alpha is not None:
+        alpha = np.asarray(alpha, bool)
+        if alpha.shape != np.shape(image)[:2]:
+            raise ValueError(f"alpha of shape {alpha.shape} for an image of {np.shape(image)[:2]}")
     if fmt == "npy":
         buf = io.BytesIO()
-        np.save(buf, np.asarray(image, np.float32), allow_pickle=False)
+        arr = np.asarray(image, np.float32)
+        if alpha is not None:
+            arr = np.concatenate([arr, alpha[..., None].astype(np.float32)], axis=-1)
+        np.save(buf, arr, allow_pickle=False)
         return buf.getvalue()
     import cv2
 
     if fmt == "png":
-        ok, data = cv2.imencode(".png", to_uint8(image)[..., ::-1])
+        bgr = to_uint8(image)[..., ::-1]
+        if alpha is not None:
+            bgr = np.concatenate([bgr, np.where(alpha, 255, 0).astype(np.uint8)[..., None]], axis=-1)
+        ok, data = cv2.imencode(".png", np.ascontiguousarray(bgr))
     elif fmt == "exr":
-        return encode_exr(image)
+        return encode_exr(image, alpha)
     else:
         raise ValueError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
     if not ok:
@@ -43,12 +59,15 @@ def _attr(name: str, kind: str, value: bytes) -> bytes:
     return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(value)) + value
 
 
-def encode_exr(image: np.ndarray) -> bytes:
-    """A scanline OpenEXR 2 file, uncompressed, 32-bit float channels R, G, B (written here because the
-    OpenCV wheel is built without OpenEXR)."""
+def encode_exr(image: np.ndarray, alpha: np.ndarray | None = None) -> bytes:
+    """A scanline OpenEXR 2 file, uncompressed, 32-bit float channels R, G, B (and A with ``alpha``: 1.0
+    on object pixels, 0.0 elsewhere) (written here because the OpenCV wheel is built without OpenEXR)."""
     img = np.asarray(image, np.float32)
     H, W = img.shape[:2]
     names = ("B", "G", "R")  # channels are stored in alphabetical order
+    if alpha is not None:  # stored first (A < B); img[..., ::-1] below puts it first too
+        img = np.concatenate([img, np.asarray(alpha, bool)[..., None].astype(np.float32)], axis=-1)
+        names = ("A", "B", "G", "R")
     chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", 2, 0, 1, 1) for n in names) + b"\0"
     box = struct.pack("<iiii", 0, 0, W - 1, H - 1)
     header = (struct.pack("<ii", 20000630, 2)
@@ -58,10 +77,10 @@ def encode_exr(image: np.ndarray) -> bytes:
               + _attr("pixelAspectRatio", "float", struct.pack("<f", 1.0))
               + _attr("screenWindowCenter", "v2f", struct.pack("<ff", 0.0, 0.0))
               + _attr("screenWindowWidth", "float", struct.pack("<f", 1.0)) + b"\0")
-    line_bytes = W * 4 * 3
+    line_bytes = W * 4 * len(names)
     start = len(header) + 8 * H
     offsets = np.arange(H, dtype=np.uint64) * np.uint64(8 + line_bytes) + np.uint64(start)
-    planar = np.ascontiguousarray(img[..., ::-1].transpose(0, 2, 1)).astype("<f4")  # (H, [B,G,R], W)
+    planar = np.ascontiguousarray(img[..., ::-1].transpose(0, 2, 1)).astype("<f4")  # (H, [A,]B,G,R, W)
     lines = np.empty((H, 8 + line_bytes), np.uint8)
     lines[:, :4] = np.arange(H, dtype="<i4").view(np.uint8).reshape(H, 4)
     lines[:, 4:8] = np.frombuffer(struct.pack("<i", line_bytes), np.uint8)

@@ -6,7 +6,10 @@ Endpoints (reading needs no token; nothing here changes data):
 * ``GET /v1/objects`` — the stores with a summary each
 * ``GET /v1/objects/{id}`` — attributes and the quality report of one store
 * ``POST /v1/objects/{id}/renders`` — body :class:`~lightdome.models.render_request.RenderRequest`;
-  returns PNG (default), EXR or .npy (float32, linear) by ``?format=png|exr|npy`` or the Accept header.
+  returns PNG (default), EXR or .npy (float32, linear) by ``?format=png|exr|npy`` or the Accept header;
+  ``?alpha=true`` adds the object mask as an alpha channel (RGBA PNG: 255 object, 0 background). The
+  ``X-Lightdome-Coverage`` header says how far the request's camera and lamps lie from the captured
+  directions (:func:`lightdome.render.btfdata.coverage`, docs/render.md).
 
 Overload: at most ``max_concurrent`` renders run at once and ``max_queue`` more may wait; anything beyond
 that gets 503 with ``Retry-After`` at once instead of piling up.
@@ -31,7 +34,7 @@ from lightdome.common.settings import ServiceSettings
 from lightdome.models.render_request import RenderRequest
 
 from . import output
-from .btfdata import NotABTFStore, StoreCache
+from .btfdata import NotABTFStore, StoreCache, coverage
 from .engine import RenderInputError, render
 from .raster import shared_rasterizer
 
@@ -44,6 +47,12 @@ class RenderSettings(ServiceSettings):
     retry_after_s: int = Field(1, ge=1, description="Retry-After of a 503")
     max_pixels: int = Field(2048 * 2048, gt=0, description="largest width×height served")
     max_body_bytes: int = Field(96 * 1024 * 1024, gt=0, description="uploaded 'vertices' can be large")
+    coverage_threshold_deg: float = Field(25.0, gt=0, le=180, description="X-Lightdome-Coverage says "
+                                          "outside=true beyond this angle to the captured directions")
+
+
+COVERAGE_HEADER = "X-Lightdome-Coverage"
+EXPOSED_HEADERS = f"X-Render-Time-Ms, X-Object-Id, {COVERAGE_HEADER}"
 
 
 class ObjectSummary(BaseModel):
@@ -191,7 +200,10 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
                          409: {"description": "the store is still being written (status not success)"},
                          503: {"description": "overloaded; retry after Retry-After seconds"}})
     def render_object(object_id: str, body: RenderRequest, request: Request,
-                      format: str | None = Query(None, description="png (default), exr or npy")) -> Response:
+                      format: str | None = Query(None, description="png (default), exr or npy"),
+                      alpha: bool = Query(False, description="add the object mask as alpha: RGBA PNG (255 "
+                                                             "object, 0 background), A channel in npy/EXR"),
+                      ) -> Response:
         oid = _object_id(object_id)
         try:
             fmt = output.format_from(format, request.headers.get("accept"))
@@ -220,13 +232,19 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
                     result = render(data, body, rasterizer)
                 except RenderInputError as exc:
                     raise HTTPException(422, str(exc)) from exc
-                payload = output.encode(result.image, fmt)
+                payload = output.encode(result.image, fmt, result.mask if alpha else None)
+                view_dirs, light_dirs = data.captured_directions()
+                cov = (coverage(view_dirs, light_dirs, body, settings.coverage_threshold_deg)
+                       if len(view_dirs) else None)
                 elapsed = time.perf_counter() - t0
                 render_seconds.observe(elapsed)
                 ms = elapsed * 1000.0
         finally:
             admission.leave()
-        return Response(payload, media_type=output.FORMATS[fmt],
-                        headers={"X-Render-Time-Ms": f"{ms:.1f}", "X-Object-Id": oid})
+        headers = {"X-Render-Time-Ms": f"{ms:.1f}", "X-Object-Id": oid,
+                   "Access-Control-Expose-Headers": EXPOSED_HEADERS}
+        if cov is not None:
+            headers[COVERAGE_HEADER] = cov.header()
+        return Response(payload, media_type=output.FORMATS[fmt], headers=headers)
 
     return app

@@ -37,7 +37,7 @@ def _write_image(path: Path, linear, image) -> None:
         return
     import cv2
 
-    if not cv2.imwrite(str(path), image[..., ::-1]):
+    if not cv2.imwrite(str(path), np.concatenate([image[..., 2::-1], image[..., 3:]], -1)):  # RGB(A) → BGR(A)
         _fail(f"cannot write image {str(path)!r} (use .png, .jpg, .tif or .npy)")
 
 
@@ -77,6 +77,8 @@ def register(sim_app: typer.Typer) -> None:
         supersample: int = typer.Option(4, "--supersample", min=1, max=8,
                                         help="With --request: rays per pixel side (the pixel's mean over "
                                              "k×k rays; 1: a point sample at the centre)."),
+        alpha: bool = typer.Option(False, "--alpha", help="PNG with an alpha channel: 255 on object pixels "
+                                                          "(labels 1), 0 elsewhere (.npy: a fourth channel 1/0)."),
     ) -> None:
         """Render the exact ground-truth image of a scene for a render request or a dome pose."""
         from lightdome.models.render_request import RenderRequest
@@ -107,7 +109,14 @@ def register(sim_app: typer.Typer) -> None:
                 img = r.render_request(req, supersample=supersample)
             except ValueError as exc:
                 _fail(str(exc))
-        _write_image(out, img.linear, img.image)
+        linear, image = img.linear, img.image
+        if alpha:  # coverage for an object-pixel comparison (the render service's ?alpha=true)
+            import numpy as np
+
+            obj = (img.labels == 1)[..., None]
+            linear = np.concatenate([linear, obj.astype(np.float32)], -1)
+            image = np.concatenate([image, np.where(obj, 255, 0).astype(np.uint8)], -1)
+        _write_image(out, linear, image)
         typer.echo(json.dumps({"out": str(out), "width": int(img.image.shape[1]),
                                "height": int(img.image.shape[0]),
                                "object_pixels": int((img.labels == 1).sum())}))
