@@ -122,7 +122,10 @@ def test_job_api_submit_status_cancel_retry_and_events(synth_capture, redis_url,
         r = client.post("/v1/jobs", json=body, headers=auth)  # no worker: it stays queued
         assert r.status_code == 202, r.text
         job = r.json()
-        assert job["state"] == "queued" and job["n_blocks"] == 8  # 256 patches / 32 (defaults)
+        # no n_patches: chosen from the capture's camera and the scan's area before the job is queued
+        n = job["request"]["params"]["n_patches"]
+        assert n == expected_patch_count(synth_capture) and job["state"] == "queued"
+        assert job["n_blocks"] == -(-n // 32)  # ceil(n_patches / block_size 32, the default)
         assert client.get(f"/v1/jobs/{job['id']}").json()["id"] == job["id"]
         assert [j["id"] for j in client.get("/v1/jobs").json()["jobs"]] == [job["id"]]
         assert client.get("/v1/jobs/unknown").status_code == 404
@@ -163,3 +166,28 @@ def test_a_stage_redelivered_after_the_job_moved_on_is_skipped_and_stops_its_cha
     board.create("job-fresh", spec, stages.n_blocks_of(spec["params"]))
     res = task.apply(args=(spec, "job-fresh", settings.board_url, key_prefix, "prepare"))
     assert res.get()["seconds"] >= 0 and (tmp_path / "moved-on.zarr").is_dir()
+
+
+def expected_patch_count(cap: dict) -> int:
+    """The documented rule: surface area · 2 / (S · pixel width on the object)², S = 14."""
+    import open3d as o3d
+
+    from lightdome.core.camera import PinholeCamera
+    from lightdome.stores.capture import CaptureStore
+
+    cam = PinholeCamera.from_dict(CaptureStore.open(cap["capture"], mode="r").attrs["camera"])
+    mesh = o3d.io.read_triangle_mesh(cap["scan"])
+    pixel_mm = float(np.linalg.norm(cam.position)) / cam.fx
+    return round(mesh.get_surface_area() * 2 / (14 * pixel_mm) ** 2)
+
+
+def test_patch_count_follows_the_capture_resolution():
+    """Twice the resolution, four times the texels: the patch count scales with the pixels on the object."""
+    from lightdome.core.camera import PinholeCamera
+    from lightdome.pipeline.sizing import auto_patch_count
+
+    small = PinholeCamera.dome(600.0, 320, 240, 20.0).to_dict()
+    large = PinholeCamera.dome(600.0, 640, 480, 20.0).to_dict()
+    n_small, n_large = auto_patch_count(small, 34_300.0, 14), auto_patch_count(large, 34_300.0, 14)
+    assert n_large == 1801 and abs(n_large / n_small - 4) < 0.01  # the simulated can at 640×480: 1,801
+    assert auto_patch_count(large, 1.0, 14) == 16  # never fewer than 16 patches

@@ -2,7 +2,8 @@
 
 A small version of the issue's quality goal: the ``can`` scene captured with ``paper-72`` at 160×120
 (lamp at 0.4 so that highlights do not saturate the 8-bit camera, see docs/render.md), cut into 96
-patches of 10×10, rendered at held-out views, lamps and deformations at 96×96. The store is at unit
+patches of 10×10, rendered at held-out views, lamps and deformations at 96×96 and scored over the object's
+pixels. The store is at unit
 irradiance (the dome's falloff divided out, docs/stores.md), so the render and the truth apply the same
 falloff once.
 """
@@ -37,23 +38,24 @@ def can_store(tmp_path_factory):
 
 
 def test_held_out_renders_match_the_truth(can_store):
-    from lightdome.render.evaluate import evaluate
+    from lightdome.render.evaluate import evaluate, fixed_cases
 
     store, scene = can_store
-    rep = evaluate(store, scene, size=96, n_views=3)
+    rep = evaluate(store, scene, size=96, cases=fixed_cases(scene, 3))
     s = rep["summary"]
     und, dfm = s["undeformed"], s["deformed"]
-    # measured 39.72 / 39.30 dB (full), 39.45 / 38.98 (Phong alone, which the coupled diffuse and the
-    # anisotropic lobes brought closer: 38.30 / 38.22 with Lambert and Phong's lobe only), 39.55 / 39.27
-    # (nearest) on this small scene (96 patches of 10×10 at 160×120: few texels per highlight)
-    assert und["full"]["psnr"] >= 39.0
-    assert dfm["full"]["psnr"] >= 38.5
-    assert und["full"]["ssim"] >= 0.95
+    # measured over the object's pixels: 32.92 / 32.66 dB (full), 32.60 / 32.26 (Phong alone), 32.68 /
+    # 32.66 (nearest) on this small scene (96 patches of 10×10 at 160×120)
+    assert und["full"]["psnr_object"] >= 32.3
+    assert dfm["full"]["psnr_object"] >= 32.0
+    assert und["full"]["ssim_object"] >= 0.90
+    # the background the images share makes the whole-frame figure higher: it is not the headline
+    assert und["full"]["psnr_frame"] > und["full"]["psnr_object"] + 3
     assert store_radiometry(store) == "unit_irradiance"
     # each part of the model earns its place: residuals beat Phong alone, interpolation beats lookup
     for case in (und, dfm):
-        assert case["full"]["psnr"] > case["phong"]["psnr"] + 0.15
-        assert case["full"]["psnr"] >= case["nearest"]["psnr"] - 0.1
+        assert case["full"]["psnr_object"] > case["phong"]["psnr_object"] + 0.15
+        assert case["full"]["psnr_object"] >= case["nearest"]["psnr_object"] - 0.1
 
 
 def store_radiometry(store: str) -> str:
@@ -62,28 +64,56 @@ def store_radiometry(store: str) -> str:
     return BTFStore.open(store).attrs["radiometry"]["convention"]
 
 
-def test_evaluate_command_scores_random_held_out_poses(can_store, tmp_path):
-    """``lightdome evaluate --random N``: N reproducible random poses in the documented ranges."""
+def test_random_requests_span_cameras_lamps_and_deformations(can_store):
+    """``random_cases``: reproducible, with the dome's and other cameras, 1–3 point and distant lamps up to
+    15° beyond the captured λ range, and bend/twist/taper."""
+    from lightdome.core.conventions import normalize
+    from lightdome.render.evaluate import Coverage, random_cases
+
+    store, scene = can_store
+    cov = Coverage.of_store(store)
+    assert cov.lam == (30.0, 60.0) and cov.beta[1] == 60.0  # paper-72
+    cases = random_cases(40, 5, scene, cov)
+    assert [c.camera for c in cases] == [c.camera for c in random_cases(40, 5, scene, cov)]
+    assert [c.camera for c in cases] != [c.camera for c in random_cases(40, 6, scene, cov)]
+    distances, lamps, kinds, ops = [], [], set(), set()
+    for c in cases:
+        view = normalize(np.subtract(c.camera["position"], c.camera["look_at"]))
+        distances.append(float(np.linalg.norm(np.subtract(c.camera["position"], c.camera["look_at"]))))
+        assert 1 <= len(c.lights) <= 3 and c.deformation
+        lamps.append(len(c.lights))
+        for li in c.lights:
+            kinds.add("point" if "position" in li else "distant")
+            angle = np.degrees(np.arccos(np.dot(view, normalize(np.asarray(li.get("position") or li["direction"])))))
+            assert 15.0 - 1e-6 <= angle <= 75.0 + 1e-6  # captured λ 30–60°, 15° beyond either end
+        ops.update(o["op"] for o in c.deformation)
+        c.request(64, deformed=True)  # a valid RenderRequest
+    assert kinds == {"point", "distant"} and set(lamps) == {1, 2, 3} and ops == {"bend", "twist", "taper"}
+    assert min(distances) < 0.8 * scene.camera.distance_mm < scene.camera.distance_mm * 1.2 < max(distances)
+    assert len({c.camera["fov_deg"] for c in cases}) > 10
+
+
+def test_evaluate_command_scores_random_requests(can_store, tmp_path):
+    """``lightdome evaluate --random N --seed S``: the object figures, per case, with error maps."""
     import json
     import subprocess
     import sys
 
-    from lightdome.render.evaluate import RANDOM_RANGES, random_cases
-
-    cases = random_cases(3, seed=5)
-    assert cases == random_cases(3, seed=5) and cases != random_cases(3, seed=6)
-    for case in cases:
-        for value, key in zip(case, ("alpha", "beta", "lambda"), strict=True):
-            lo, hi = RANDOM_RANGES[key]
-            assert lo <= value <= hi
     store, scene = can_store
     scene_file = tmp_path / "can-dim.json"  # the fixture's scene (dimmer lamp, smaller camera), as a file
     scene_file.write_text(scene.model_dump_json())
-    out = subprocess.run([sys.executable, "-m", "lightdome", "evaluate", store, "--scene", str(scene_file), "--random", "2",
-                          "--seed", "5", "--size", "48", "--json"], capture_output=True, text=True, timeout=300)
+    images = tmp_path / "eval"
+    out = subprocess.run([sys.executable, "-m", "lightdome", "evaluate", store, "--scene", str(scene_file),
+                          "--random", "2", "--seed", "5", "--size", "48", "--methods", "full", "--json",
+                          "--images", str(images)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     rep = json.loads(out.stdout)
-    assert [tuple(c) for c in rep["cases"]] == random_cases(2, seed=5)
-    # measured 39.4 / 40.4 dB (undeformed / deformed) at 48²
-    assert rep["summary"]["undeformed"]["full"]["psnr"] > 37.0
-    assert rep["summary"]["deformed"]["full"]["psnr"] > 37.0
+    assert len(rep["cases"]) == 2 and len(rep["rows"]) == 4  # 2 requests × (undeformed, deformed) × 1 method
+    # measured 36.7 / 36.1 dB (undeformed / deformed) over the object at 48²
+    assert rep["summary"]["undeformed"]["full"]["psnr_object"] > 35.0
+    assert rep["summary"]["deformed"]["full"]["psnr_object"] > 34.5
+    assert all(r["view_gap_deg"] >= 0 and r["lamp_gap_deg"] >= 0 for r in rep["rows"])
+    assert (images / "cases.csv").read_text().count("\n") == 5 and (images / "case00_def_full_error.png").is_file()
+    bad = subprocess.run([sys.executable, "-m", "lightdome", "evaluate", store, "--scene", str(scene_file),
+                          "--methods", "best"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "unknown method" in bad.stderr

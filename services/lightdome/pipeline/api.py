@@ -144,11 +144,16 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
     @app.post("/v1/jobs", status_code=202, response_model=JobStatus, dependencies=[Depends(auth)])
     def submit_job(req: JobRequest) -> JobStatus:
         """Queue a job; 400 if the inputs cannot work."""
+        from lightdome.pipeline import sizing, stages
         from lightdome.pipeline.tasks import submit
 
         _check_paths(req, settings)
+        try:  # parameters chosen from the capture (the patch count) are fixed before the job is queued
+            spec = sizing.resolve(req.model_dump())
+        except stages.JobInputError as exc:
+            raise HTTPException(400, str(exc)) from exc
         job_id = uuid.uuid4().hex[:12]
-        submit(celery(), board(), req.model_dump(), job_id)
+        submit(celery(), board(), spec, job_id)
         return status_of(job_id)
 
     @app.get("/v1/jobs", response_model=JobList)

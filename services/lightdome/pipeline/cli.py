@@ -72,7 +72,9 @@ def register(app: typer.Typer) -> None:
         prefix: str | None = typer.Option(None, "--prefix", help="queue / key prefix"),
         params: str | None = typer.Option(None, "--params", help="PipelineParams as JSON, e.g. "
                                                                  "'{\"n_patches\": 1764}'"),
-        n_patches: int | None = typer.Option(None, "--n-patches", help="number of patches"),
+        n_patches: int | None = typer.Option(None, "--n-patches", min=1, max=20000,
+                                             help="number of patches (default: chosen from the capture: "
+                                                  "texels √2 finer than the camera's pixels on the object)"),
         timeout: float = typer.Option(3600, "--timeout", help="give up following the job after this (s)"),
     ) -> None:
         """Turn a capture and a scan into a BTF store, following the job with a progress bar."""
@@ -89,7 +91,15 @@ def register(app: typer.Typer) -> None:
         except Exception as exc:
             typer.echo(f"bad parameters: {exc}", err=True)
             raise typer.Exit(2) from exc
-        spec = req.model_dump()
+        from lightdome.pipeline import sizing
+
+        try:
+            spec = sizing.resolve(req.model_dump())
+        except stages.JobInputError as exc:
+            typer.echo(f"job failed: {exc}", err=True)
+            raise typer.Exit(1) from exc
+        typer.echo(f"{spec['params']['n_patches']} patches of {spec['params']['patch_size']}² texels"
+                   + (" (chosen from the capture's camera; --n-patches to set)" if not p.get("n_patches") else ""))
         cols = (TextColumn("{task.description:<28}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
                 TimeRemainingColumn())
         if eager:

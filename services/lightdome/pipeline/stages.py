@@ -1211,12 +1211,18 @@ def quality_report(store: BTFStore) -> dict:
     if "patches" in st and "fill" in st and "started_at" in st.get("fill", {}):
         timings["blocks"] = round(st["fill"]["started_at"] - st["patches"]["finished_at"], 4)
     rms = np.asarray(g["quality/rms_error"][...])
+    # the store's reconstruction of the captured samples over the object's texels, as PSNR (the samples
+    # are 8-bit units at unit irradiance): an in-sample figure, weighted by each patch's valid samples
+    w = nvs[used].astype(np.float64)
+    mse = float(np.sum(w * rms[used].astype(np.float64) ** 2) / w.sum()) if used.any() and w.sum() > 0 else None
+    fit_psnr = (float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)) if mse is not None else None
     return {
         "images_per_patch": {"fit": 2.0, "pca": mean(rank), "total": 2.0 + mean(rank),
                              "no_clamp": 2.0 + mean(rnc), "pca_only": mean(rpo)},
         "compression_ratio": float(raw_bytes / data_bytes) if data_bytes else None,
         "raw_observed_bytes": raw_bytes, "store_data_bytes": data_bytes,
         "rms_error": float(rms[used].mean()) if used.any() else None,
+        "fit_psnr_object_db": fit_psnr,
         "phong_rms": mean(np.asarray(g["quality/phong_rms"][...])),
         "rel_error": mean(np.asarray(g["quality/rel_error"][...])),
         "patches_with_data": int(used.sum()), "n_patches": store.n_patches,
@@ -1266,6 +1272,9 @@ SEQUENTIAL = {"prepare": prepare, "silhouettes": silhouettes, "carve": carve, "a
 
 def run_inline(spec: dict, progress: Progress = _noop) -> dict:
     """The whole job in this process (``lightdome process --eager`` and tests)."""
+    from . import sizing
+
+    spec = sizing.resolve(spec)
     for fn in SEQUENTIAL.values():
         fn(spec, progress)
     store = open_out(spec)

@@ -185,7 +185,10 @@ def job_canvas(app: Celery, spec: dict, job_id: str, board_url: str, prefix: str
 
 def submit(app: Celery, board: JobBoard, spec: dict, job_id: str | None = None) -> str:
     """Record a job on the board and send its canvas; returns the job id."""
+    from . import sizing
+
     settings: PipelineSettings = app.lightdome_settings
+    spec = sizing.resolve(spec)  # the block count depends on the patch count: choose it now
     job_id = job_id or uuid.uuid4().hex[:12]
     if board.get(job_id) is None:
         board.create(job_id, spec, stages.n_blocks_of(spec["params"]))

@@ -83,25 +83,54 @@ def register(app: typer.Typer) -> None:
         store: Path = typer.Argument(..., help="BTF store (<object>.zarr)"),
         scene: str = typer.Option(..., "--scene", "-s", help="scene name or file the store was captured from"),
         as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
-        size: int = typer.Option(128, "--size", help="width and height of the evaluation images"),
-        views: int = typer.Option(6, "--views", help="held-out views per case (at most 6)"),
-        out_dir: Path | None = typer.Option(None, "--images", help="also write render/truth PNGs here"),
-        random: int = typer.Option(0, "--random", min=0, max=100,
-                                   help="score N random held-out poses instead of the fixed ones (α any, β "
-                                        "0–60°, λ 25–65°)"),
-        seed: int = typer.Option(42, "--seed", help="seed of --random"),
+        size: int = typer.Option(384, "--size", min=16, max=2048, help="width and height of the images"),
+        random: int = typer.Option(12, "--random", min=1, max=200,
+                                   help="number of random held-out requests (cameras, 1–3 lamps, deformations)"),
+        seed: int = typer.Option(0, "--seed", help="seed of the random requests (the same seed, the same set)"),
+        fixed: bool = typer.Option(False, "--fixed", help="score the six fixed virtual dome poses instead "
+                                                          "(one point lamp, bend 60° + twist 90°)"),
+        truth: str = typer.Option("raycast", "--truth", help="truth renderer of the scene: raycast (the "
+                                                             "simulator's) or mitsuba (Mitsuba 3)"),
+        methods: str = typer.Option("full,phong,nearest", "--methods",
+                                    help="comma-separated: full (the service's default), phong (model "
+                                         "only), nearest (nearest captured sample)"),
+        out_dir: Path | None = typer.Option(None, "--images", help="write render, truth and error-map PNGs "
+                                                                     "and cases.csv here"),
+        per_case: bool = typer.Option(False, "--per-case", help="also print the per-case table"),
     ) -> None:
-        """Score renders of held-out views, lamps and deformations against the simulator's truth.
+        """Score renders of never-captured requests against the simulated world's truth.
 
-        Reports PSNR and SSIM (skimage.metrics, on the 8-bit images, whole frame) for the full model,
-        Phong alone and nearest-sample lookup, undeformed and deformed.
+        The headline is object-pixel PSNR: over the pixels where the render or the truth shows the
+        object. SSIM is over the object's bounding box; whole-frame PSNR (background included) is the
+        secondary column. Means are printed per method, undeformed and deformed; each case's coverage gap
+        (angle from its view and lamps to the nearest captured direction) is in --per-case and --json.
+
+        Example: lightdome evaluate can.zarr --scene can --random 12 --seed 0 --size 384 --images eval/
         """
         import os
 
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-        from .evaluate import evaluate, format_report, random_cases
+        from .evaluate import METHODS, evaluate, fixed_cases, format_report
 
-        report = evaluate(str(store), scene, size=size, n_views=views,
-                          images_dir=str(out_dir) if out_dir else None,
-                          cases=random_cases(random, seed) if random else None)
-        typer.echo(json.dumps(report, indent=2) if as_json else format_report(report))
+        chosen = [m.strip() for m in methods.split(",") if m.strip()]
+        unknown = [m for m in chosen if m not in METHODS]
+        if unknown or not chosen:
+            raise typer.BadParameter(f"unknown method(s) {unknown}; choose from {', '.join(METHODS)}",
+                                     param_hint="--methods")
+        if truth not in ("raycast", "mitsuba"):
+            raise typer.BadParameter("choose raycast or mitsuba", param_hint="--truth")
+        from .btfdata import NotABTFStore
+
+        try:
+            cases = None
+            if fixed:
+                from lightdome.sim.scenes import load_scene
+
+                cases = fixed_cases(load_scene(scene))
+            report = evaluate(str(store), scene, size=size, cases=cases, n_random=random, seed=seed,
+                              images_dir=str(out_dir) if out_dir else None,
+                              methods={m: METHODS[m] for m in chosen}, truth=truth)
+        except (NotABTFStore, ValueError, FileNotFoundError, ImportError) as exc:
+            typer.echo(f"cannot evaluate: {exc}", err=True)
+            raise typer.Exit(2) from exc
+        typer.echo(json.dumps(report, indent=2) if as_json else format_report(report, per_case=per_case))

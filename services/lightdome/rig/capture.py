@@ -40,8 +40,8 @@ class CaptureOptions:
     rig_url: str | None = None
     token: str | None = None
     config: Path | None = None
-    width: int = 64
-    height: int = 48
+    width: int | None = None  # None: the scene camera's resolution (synthetic: the rig configuration's)
+    height: int | None = None
     drop_rate: float = 0.0
     resume: bool = False
     progress: bool = True
@@ -134,7 +134,8 @@ def sim_stack(opts: CaptureOptions, data_dir: Path):
                 "--time-scale", str(opts.time_scale)), work / "servos.log", env)
             _wait(lambda: link.is_symlink() and Path(f"{link}.ctl").exists(), opts.startup_timeout_s,
                   "the servo emulator", procs, work)
-            data["camera"].update(kind="synthetic", width=opts.width, height=opts.height)
+            data["camera"].update(kind="synthetic", width=opts.width or cfg.camera.width,
+                                  height=opts.height or cfg.camera.height)
             data["scanner"]["kind"] = "none"
         else:
             # the simulated dome runs the servo emulator on the link itself and renders at its positions
@@ -143,7 +144,8 @@ def sim_stack(opts: CaptureOptions, data_dir: Path):
             procs.start("simulated dome", lightdome_argv(
                 "sim", "dome", "--scene", opts.scene, "--config", str(cfg_path), "--link", str(link),
                 "--port", "0", "--ready-file", str(ready), "--time-scale", str(opts.time_scale),
-                "--width", str(opts.width), "--height", str(opts.height)), work / "dome.log", env)
+                *(["--width", str(opts.width)] if opts.width else []),
+                *(["--height", str(opts.height)] if opts.height else [])), work / "dome.log", env)
             _wait(ready.exists, opts.startup_timeout_s, "the simulated dome", procs, work)
             dome_url = json.loads(ready.read_text())["url"]
             _wait(lambda: _healthy(dome_url), opts.startup_timeout_s, "the simulated dome", procs, work)

@@ -51,8 +51,11 @@ def register(app: typer.Typer) -> None:
         token: str = typer.Option(None, "--token", help="bearer token of the rig given by --rig "
                                   "(env LIGHTDOME_TOKEN)"),
         config: Path = typer.Option(None, "--config", help="rig configuration to start from (sim mode)"),
-        width: int = typer.Option(64, "--width", help="image width (synthetic camera / sim dome)"),
-        height: int = typer.Option(48, "--height", help="image height"),
+        width: int | None = typer.Option(None, "--width", min=8, max=4096,
+                                         help="image width (default: the scene camera's, e.g. 640 for the can; "
+                                              "with --scene synthetic the rig configuration's camera)"),
+        height: int | None = typer.Option(None, "--height", min=8, max=4096,
+                                          help="image height (default: the scene camera's / the configuration's)"),
         drop_rate: float = typer.Option(0.0, "--drop-rate", help="servo emulator: fraction of lost replies"),
         resume: bool = typer.Option(False, "--resume", help="continue an existing store instead of failing"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),

@@ -1,0 +1,72 @@
+"""Parameters chosen from the capture: the patch count, and with it the texel density.
+
+A texel finer than the camera's pixel on the object holds no more detail (the images do not have it) and
+costs samples per texel; a coarser one throws detail away. So, unless the job names ``n_patches``, the
+mesh is cut into as many S×S patches as make the texel grid sample the images a little finer than their
+pixels, :data:`TEXELS_PER_PIXEL` texels per pixel width at the object's distance (two per pixel area, so
+that resampling a frame onto the texels keeps the detail up to the image's own resolution)::
+
+    pixel_mm   = camera distance / fx                    (one pixel, at the object's centre)
+    n_patches  = round(scan surface area · TEXELS_PER_PIXEL² / (S · pixel_mm)²)
+
+For the simulated can (640×480, 20° field of view, 600 mm, 34,300 mm² of surface) that is 1,802 patches
+of 14×14, close to the paper's 1,764.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lightdome.core.camera import PinholeCamera
+
+MIN_PATCHES, MAX_PATCHES = 16, 20000
+TEXELS_PER_PIXEL = math.sqrt(2.0)  # texels per pixel width on the object
+
+
+def pixel_pitch_mm(camera: dict) -> float:
+    """Width (mm) of one camera pixel on a plane through the object's centre (the world origin)."""
+    cam = PinholeCamera.from_dict(camera)
+    distance = float(np.linalg.norm(cam.position))
+    if not (distance > 0 and cam.fx > 0):
+        raise ValueError(f"camera at distance {distance} mm with fx {cam.fx}")
+    return distance / float(cam.fx)
+
+
+def mesh_area_mm2(vertices: np.ndarray, faces: np.ndarray) -> float:
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+
+
+def auto_patch_count(camera: dict, area_mm2: float, patch_size: int) -> int:
+    """Patches of ``patch_size``² texels at :data:`TEXELS_PER_PIXEL` per camera pixel (module docstring)."""
+    pitch = pixel_pitch_mm(camera) / TEXELS_PER_PIXEL
+    n = round(area_mm2 / (patch_size * pitch) ** 2)
+    return int(min(max(n, MIN_PATCHES), MAX_PATCHES))
+
+
+def resolve(spec: dict) -> dict:
+    """``spec`` (a JobRequest as a dict) with ``params.n_patches`` chosen from the capture if it is null.
+
+    Raises :class:`lightdome.pipeline.stages.JobInputError` when the capture or the scan cannot be read.
+    """
+    params = spec["params"]
+    if params.get("n_patches"):
+        return spec
+    from . import stages
+
+    cap = stages.open_capture(spec["capture"])
+    camera = cap.attrs.get("camera")
+    if not camera:
+        raise stages.JobInputError(f"capture {spec['capture']!r} has no 'camera' attribute")
+    mesh = stages.load_scan(spec["scan"])
+    area = mesh_area_mm2(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+    try:
+        n = auto_patch_count(camera, area, int(params["patch_size"]))
+    except (KeyError, ValueError, ZeroDivisionError) as exc:
+        raise stages.JobInputError(f"capture {spec['capture']!r}: camera attributes unusable ({exc})") from exc
+    if not math.isfinite(n):
+        raise stages.JobInputError("cannot choose a patch count from the capture")
+    return {**spec, "params": {**params, "n_patches": n}}
