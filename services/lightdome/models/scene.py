@@ -67,6 +67,120 @@ class HeightSpec(_M):
     softness: float = Field(0.15, gt=0.01, le=1)
 
 
+# ---- Mitsuba 3 BSDFs (rendered by lightdome.sim.mitsuba_truth only) ----------------------------------
+
+# Mitsuba's tabulated conductors (its `conductor`/`roughconductor` "material" names); "none": a perfect mirror
+MITSUBA_CONDUCTORS = (
+    "none", "a-C", "Ag", "Al", "AlAs", "AlSb", "Au", "Be", "Cr", "CsI", "Cu", "Cu2O", "CuO", "d-C", "Hg",
+    "HgTe", "Ir", "K", "Li", "MgO", "Mo", "Na_palik", "Nb", "Ni_palik", "Rh", "Se", "SiC", "SnTe", "Ta", "Te",
+    "ThF4", "TiC", "TiN", "TiO2", "VC", "V_palik", "VN", "W",
+)
+_RGB01 = ("rgb", 0.0, 1.0)
+_IOR = ("float", 1.0, 4.0)
+_ALPHA = ("float", 0.001, 1.0)
+_UNIT = ("float", 0.0, 1.0)
+_DIST = ("choice", ("beckmann", "ggx"))
+_BOOL = ("bool",)
+# Per BSDF type: parameter name → (kind, ...bounds). Only these names are accepted, so a typo is an error
+# here rather than a silently ignored Mitsuba property.
+MITSUBA_BSDF_PARAMS: dict[str, dict[str, tuple]] = {
+    "diffuse": {"reflectance": _RGB01},
+    "plastic": {"diffuse_reflectance": _RGB01, "specular_reflectance": _RGB01, "int_ior": _IOR,
+                "ext_ior": _IOR, "nonlinear": _BOOL},
+    "roughplastic": {"distribution": _DIST, "alpha": _ALPHA, "diffuse_reflectance": _RGB01,
+                     "specular_reflectance": _RGB01, "int_ior": _IOR, "ext_ior": _IOR, "nonlinear": _BOOL},
+    "conductor": {"material": ("choice", MITSUBA_CONDUCTORS), "eta": ("rgb", 0.0, 10.0),
+                  "k": ("rgb", 0.0, 20.0), "specular_reflectance": _RGB01},
+    "roughconductor": {"material": ("choice", MITSUBA_CONDUCTORS), "eta": ("rgb", 0.0, 10.0),
+                       "k": ("rgb", 0.0, 20.0), "specular_reflectance": _RGB01, "distribution": _DIST,
+                       "alpha": _ALPHA, "alpha_u": _ALPHA, "alpha_v": _ALPHA},
+    "principled": {"base_color": _RGB01, "roughness": _UNIT, "metallic": _UNIT, "specular": _UNIT,
+                   "spec_tint": _UNIT, "anisotropic": _UNIT, "sheen": _UNIT, "sheen_tint": _UNIT,
+                   "clearcoat": _UNIT, "clearcoat_gloss": _UNIT, "eta": ("float", 1.01, 4.0)},
+    "blendbsdf": {"weight": _UNIT},
+}
+# the parameter a `reflectance` texture feeds, per type
+MITSUBA_TEXTURED_PARAM = {"diffuse": "reflectance", "plastic": "diffuse_reflectance",
+                          "roughplastic": "diffuse_reflectance", "conductor": "specular_reflectance",
+                          "roughconductor": "specular_reflectance", "principled": "base_color"}
+
+
+def _check_param(bsdf: str, name: str, value, rule: tuple):
+    kind = rule[0]
+    where = f"mitsuba {bsdf} parameter {name!r}"
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} must be true or false, not {value!r}")
+        return value
+    if kind == "choice":
+        if value not in rule[1]:
+            raise ValueError(f"{where} must be one of {', '.join(rule[1])}, not {value!r}")
+        return value
+    lo, hi = rule[1], rule[2]
+    vals = value if isinstance(value, list) else [value]
+    if kind == "float" and isinstance(value, list):
+        raise ValueError(f"{where} must be a number, not a list")
+    if kind == "rgb" and isinstance(value, list) and len(value) != 3:
+        raise ValueError(f"{where} must be a number or an RGB list of 3 numbers, not {len(value)} numbers")
+    for v in vals:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v:
+            raise ValueError(f"{where} must be numeric, not {v!r}")
+        if not lo <= v <= hi:
+            raise ValueError(f"{where} must lie in [{lo}, {hi}], not {v}")
+    return [float(v) for v in value] if isinstance(value, list) else float(value)
+
+
+class MitsubaBsdf(_M):
+    """A Mitsuba 3 BSDF for the Mitsuba renderer (``lightdome.sim.mitsuba_truth``), named by its plugin
+    ``type`` with a few of its parameters (Mitsuba's own names and units; see MITSUBA_BSDF_PARAMS for the
+    accepted names and their ranges). ``blendbsdf`` mixes exactly two nested BSDFs ``bsdfs`` by ``weight``
+    (0: the first, 1: the second). The ray caster cannot evaluate these: it renders the material's
+    ordinary fields (albedo, specular, ...) instead, which the scene should set as an approximation."""
+
+    type: Literal["diffuse", "plastic", "roughplastic", "conductor", "roughconductor", "principled",
+                  "blendbsdf"]
+    params: dict[str, float | bool | str | list[float]] = Field(
+        default_factory=dict, max_length=12, description="Mitsuba parameters: numbers, RGB lists, "
+                                                         "'ggx'/'beckmann', conductor names, booleans")
+    reflectance: TextureSpec | None = Field(
+        None, description="texture for the type's reflectance (diffuse: reflectance; (rough)plastic: "
+                          "diffuse_reflectance; (rough)conductor: specular_reflectance; principled: "
+                          "base_color), RGB in [0, 1]; paths resolve against the scene file's folder")
+    bsdfs: list[MitsubaBsdf] = Field(default_factory=list, max_length=2,
+                                     description="blendbsdf: the two BSDFs it mixes")
+
+    @model_validator(mode="after")
+    def _check(self):
+        rules = MITSUBA_BSDF_PARAMS[self.type]
+        unknown = sorted(set(self.params) - set(rules))
+        if unknown:
+            raise ValueError(f"mitsuba {self.type} has no parameter {', '.join(map(repr, unknown))} "
+                             f"(accepted: {', '.join(rules)})")
+        self.params = {k: _check_param(self.type, k, v, rules[k]) for k, v in self.params.items()}
+        if self.type == "blendbsdf":
+            if len(self.bsdfs) != 2:
+                raise ValueError(f"mitsuba blendbsdf needs exactly two 'bsdfs', got {len(self.bsdfs)}")
+            if self.reflectance is not None:
+                raise ValueError("mitsuba blendbsdf takes no 'reflectance' texture (give it to the bsdfs)")
+        elif self.bsdfs:
+            raise ValueError(f"'bsdfs' is only for mitsuba blendbsdf, not {self.type}")
+        if self.reflectance is not None and self.reflectance.gray:
+            raise ValueError("a mitsuba reflectance texture is RGB: 'gray' must be false")
+        if self.reflectance is not None and MITSUBA_TEXTURED_PARAM[self.type] in self.params:
+            raise ValueError(f"give mitsuba {self.type} either the {MITSUBA_TEXTURED_PARAM[self.type]!r} "
+                             "parameter or a 'reflectance' texture, not both")
+        if self.type == "conductor" or self.type == "roughconductor":
+            if "material" in self.params and ({"eta", "k"} & set(self.params)):
+                raise ValueError(f"mitsuba {self.type}: give 'material' or 'eta'/'k', not both")
+        if self.type == "roughconductor" and "alpha" in self.params and ({"alpha_u", "alpha_v"}
+                                                                         & set(self.params)):
+            raise ValueError("mitsuba roughconductor: give 'alpha' or 'alpha_u'/'alpha_v', not both")
+        return self
+
+    def depth(self) -> int:
+        return 1 + max((b.depth() for b in self.bsdfs), default=0)
+
+
 class MaterialSpec(_M):
     name: str = "material"
     albedo: TextureSpec = Field(default_factory=TextureSpec, description="diffuse albedo, RGB in [0, 1]")
@@ -74,6 +188,15 @@ class MaterialSpec(_M):
     sheen: SheenSpec = Field(default_factory=SheenSpec)
     height: HeightSpec = Field(default_factory=HeightSpec)
     two_sided: bool = Field(False, description="shade the back face too (sheets)")
+    mitsuba: MitsubaBsdf | None = Field(
+        None, description="a Mitsuba 3 BSDF for the Mitsuba renderer (`--renderer mitsuba`); the ray caster "
+                          "renders the fields above instead, as an approximation")
+
+    @model_validator(mode="after")
+    def _mitsuba_depth(self):
+        if self.mitsuba is not None and self.mitsuba.depth() > 3:
+            raise ValueError("mitsuba blendbsdf nesting is limited to 3 levels")
+        return self
 
 
 # ---- shapes ------------------------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from lightdome.models.scene import Scene
 from lightdome.sim.scan import scan_ply
 from lightdome.sim.scenes import load_scene
 from lightdome.sim.sensor import expose
-from lightdome.sim.truth import TruthRenderer
+from lightdome.sim.truth import TruthRenderer, new_renderer
 from lightdome.stores.capture import CaptureStore
 
 
@@ -39,14 +39,16 @@ def capture_attrs(scene: Scene, renderer: TruthRenderer, session: str) -> dict:
 def write_capture(scene: Scene | str, poses, out_url: str, *, backgrounds_lambda=(0.0,),
                   measured=None, noise: bool = True, seed: int = 0, session: str | None = None,
                   width: int | None = None, height: int | None = None, exposure_ms: float | None = None,
-                  include_scan: bool = True, truth_labels: bool = True) -> CaptureStore:
+                  include_scan: bool = True, truth_labels: bool = True,
+                  renderer: str = "raycast") -> CaptureStore:
     """Render ``poses`` ((N, 4) α, β, γ, λ in degrees) of ``scene`` into a new capture store at ``out_url``.
 
     ``measured`` (N, 4): poses to render at and record as measured (default: the commanded ``poses``),
     to imitate servo mis-positioning. ``width``/``height`` override the scene camera's resolution.
     ``noise=False`` gives the noise-free truth (rounded and saturated). ``truth_labels`` adds the exact
     label image of every frame as ``truth/labels`` (N, H, W) uint8 (0 backdrop, 1 object, 2 platform), for
-    scoring silhouettes only. Returns the open store.
+    scoring silhouettes only. ``renderer``: ``"raycast"`` (the Open3D ray caster, default) or ``"mitsuba"``
+    (:mod:`lightdome.sim.mitsuba_truth`, needs Mitsuba 3). Returns the open store.
     Raises ``zarr``'s error if ``out_url`` already exists (a capture never overwrites).
     """
     scene = load_scene(scene)
@@ -56,11 +58,12 @@ def write_capture(scene: Scene | str, poses, out_url: str, *, backgrounds_lambda
     measured = poses if measured is None else np.asarray(measured, dtype=float).reshape(-1, 4)
     if measured.shape != poses.shape:
         raise ValueError(f"measured poses {measured.shape} do not match commanded {poses.shape}")
-    renderer = TruthRenderer(scene)
+    kind, renderer = renderer, new_renderer(scene, renderer)
     lams = [float(x) for x in backgrounds_lambda]
     attrs = capture_attrs(scene, renderer, session or f"direct-{scene.name}")
     attrs["plan"] = {"kind": "direct", "poses": poses.tolist(), "backgrounds_lambda": lams}
-    attrs["simulation"] = {"noise": noise, "seed": seed, "renderer": "lightdome.sim.truth"}
+    attrs["simulation"] = {"noise": noise, "seed": seed, "renderer": type(renderer).__module__,
+                            "renderer_kind": kind}
     cam = scene.camera
     store = CaptureStore.create(out_url, n_frames=len(poses), height=cam.height, width=cam.width,
                                 n_backgrounds=len(lams), attrs=attrs)

@@ -50,6 +50,7 @@ import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from fastapi import Depends, FastAPI, HTTPException, Query, Response
@@ -78,6 +79,9 @@ class DomeSettings(ServiceSettings):
     width: int | None = Field(None, ge=8, le=4096, description="override the scene camera's width")
     height: int | None = Field(None, ge=8, le=4096, description="override the scene camera's height")
     seed: int | None = Field(None, description="camera noise seed (None: fresh noise)")
+    renderer: Literal["raycast", "mitsuba"] = Field(
+        "raycast", description="the camera's renderer: the Open3D ray caster or Mitsuba 3 "
+                               "(lightdome.sim.mitsuba_truth)")
 
 
 class ExposureRequest(BaseModel):
@@ -158,8 +162,13 @@ class DomeWorld:
 
     def __init__(self, scene: Scene | str, rig: RigConfig | None = None, positions=None,
                  time_scale: float = 1.0, width: int | None = None, height: int | None = None,
-                 seed: int | None = None, link: str | None = None):
+                 seed: int | None = None, link: str | None = None, renderer: str = "raycast"):
         from lightdome.sim.scenes import load_scene
+        from lightdome.sim.truth import RENDERERS
+
+        if renderer not in RENDERERS:
+            raise ValueError(f"unknown renderer {renderer!r}: use one of {', '.join(RENDERERS)}")
+        self.renderer_kind = renderer
 
         s = load_scene(scene)
         if width or height:
@@ -186,9 +195,9 @@ class DomeWorld:
     @property
     def renderer(self):
         if self._renderer is None:
-            from lightdome.sim.truth import TruthRenderer
+            from lightdome.sim.truth import new_renderer
 
-            self._renderer = TruthRenderer(self.scene)
+            self._renderer = new_renderer(self.scene, self.renderer_kind)
         return self._renderer
 
     def ticks(self) -> dict[str, int]:
@@ -507,7 +516,8 @@ def run_dome(settings: DomeSettings, ready_file: str | None = None) -> None:
     signal.signal(signal.SIGINT, _exit)
     rig = RigConfig.load(settings.rig_config) if settings.rig_config else None
     world = DomeWorld(settings.scene, rig, time_scale=settings.time_scale, width=settings.width,
-                      height=settings.height, seed=settings.seed, link=settings.link)
+                      height=settings.height, seed=settings.seed, link=settings.link,
+                      renderer=settings.renderer)
     ids = [world.rig.axes[a].id for a in AXIS_NAMES]
     emulator = ServoEmulator(ids=ids, time_scale=settings.time_scale)
     world.positions = emulator.present_positions

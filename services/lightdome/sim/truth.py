@@ -413,10 +413,32 @@ def _cached_renderer(key: str) -> TruthRenderer:
     return TruthRenderer(Scene.model_validate_json(key))
 
 
-def renderer_for(scene: Scene | str) -> TruthRenderer:
-    """A cached :class:`TruthRenderer` for ``scene`` (meshes and textures are built once per scene)."""
+RENDERERS = ("raycast", "mitsuba")
+
+
+def renderer_for(scene: Scene | str, renderer: str = "raycast") -> TruthRenderer:
+    """A cached renderer for ``scene`` (meshes and textures are built once per scene): ``"raycast"``, this
+    module's :class:`TruthRenderer`, or ``"mitsuba"``, :class:`lightdome.sim.mitsuba_truth.MitsubaRenderer`
+    (same interface; needs Mitsuba 3)."""
+    if renderer not in RENDERERS:
+        raise ValueError(f"unknown renderer {renderer!r}: use one of {', '.join(RENDERERS)}")
+    if renderer == "mitsuba":
+        from lightdome.sim.mitsuba_truth import mitsuba_renderer_for
+
+        return mitsuba_renderer_for(scene)
     s = load_scene(scene)
     return _cached_renderer(s.model_dump_json())
+
+
+def new_renderer(scene: Scene | str, renderer: str = "raycast") -> TruthRenderer:
+    """A fresh (uncached) renderer of kind ``renderer`` (see :func:`renderer_for`)."""
+    if renderer not in RENDERERS:
+        raise ValueError(f"unknown renderer {renderer!r}: use one of {', '.join(RENDERERS)}")
+    if renderer == "mitsuba":
+        from lightdome.sim.mitsuba_truth import MitsubaRenderer
+
+        return MitsubaRenderer(scene)
+    return TruthRenderer(scene)
 
 
 def render_pose(scene: Scene | str, alpha: float, beta: float, gamma: float, lam: float,

@@ -28,6 +28,29 @@ def _scene(name: str, width: int | None = None, height: int | None = None):
     return s
 
 
+def _renderer(scene, kind: str):
+    from lightdome.sim.truth import new_renderer
+
+    try:
+        return new_renderer(scene, kind)
+    except (ValueError, RuntimeError) as exc:  # unknown kind, Mitsuba missing, non-square pixels
+        _fail(str(exc))
+
+
+def _check_renderer(kind: str) -> None:
+    from lightdome.sim.truth import RENDERERS
+
+    if kind not in RENDERERS:
+        _fail(f"unknown renderer {kind!r}: use one of {', '.join(RENDERERS)}")
+    if kind == "mitsuba":
+        from lightdome.sim.mitsuba_truth import MitsubaUnavailable, _mitsuba
+
+        try:
+            _mitsuba()
+        except MitsubaUnavailable as exc:
+            _fail(str(exc))
+
+
 def _write_image(path: Path, linear, image) -> None:
     import numpy as np
 
@@ -74,6 +97,8 @@ def register(sim_app: typer.Typer) -> None:
         width: int = typer.Option(None, "--width", help="Dome image width (with --pose)."),
         height: int = typer.Option(None, "--height", help="Dome image height (with --pose)."),
         no_object: bool = typer.Option(False, "--no-object", help="With --pose: a background plate."),
+        renderer: str = typer.Option("raycast", "--renderer", help="raycast (Open3D ray caster) or mitsuba "
+                                                                   "(Mitsuba 3, lightdome.sim.mitsuba_truth)."),
         supersample: int = typer.Option(4, "--supersample", min=1, max=8,
                                         help="With --request: rays per pixel side (the pixel's mean over "
                                              "k×k rays; 1: a point sample at the centre)."),
@@ -82,7 +107,6 @@ def register(sim_app: typer.Typer) -> None:
     ) -> None:
         """Render the exact ground-truth image of a scene for a render request or a dome pose."""
         from lightdome.models.render_request import RenderRequest
-        from lightdome.sim.truth import TruthRenderer
 
         s = _scene(scene, width, height)
         if (request is None) == (pose is None):
@@ -95,7 +119,7 @@ def register(sim_app: typer.Typer) -> None:
                 angles = []
             if len(angles) != 4:
                 _fail(f"--pose needs four angles 'α,β,γ,λ' in degrees, got {pose!r}")
-        r = TruthRenderer(s)
+        r = _renderer(s, renderer)
         if angles is not None:
             img = r.render_pose(*angles, object_present=not no_object)
         else:
@@ -143,6 +167,7 @@ def register(sim_app: typer.Typer) -> None:
         height: int = typer.Option(None, "--height"),
         no_noise: bool = typer.Option(False, "--no-noise", help="Noise-free images."),
         seed: int = typer.Option(0, "--seed"),
+        renderer: str = typer.Option("raycast", "--renderer", help="raycast or mitsuba."),
     ) -> None:
         """Render a capture store straight from the truth renderer at exact poses (no servos)."""
         from lightdome.sim.direct_capture import write_capture
@@ -151,8 +176,8 @@ def register(sim_app: typer.Typer) -> None:
         lams = [float(x) for x in backgrounds.split(",") if x.strip()]
         try:
             store = write_capture(_scene(scene), p, out, backgrounds_lambda=lams, width=width, height=height,
-                                  noise=not no_noise, seed=seed)
-        except (ValueError, FileExistsError) as exc:
+                                  noise=not no_noise, seed=seed, renderer=renderer)
+        except (ValueError, FileExistsError, RuntimeError) as exc:
             _fail(str(exc))
         typer.echo(json.dumps({"store": out, "frames": store.n_frames}))
 
@@ -170,6 +195,7 @@ def register(sim_app: typer.Typer) -> None:
         width: int = typer.Option(None, "--width", help="Override the scene camera's width."),
         height: int = typer.Option(None, "--height", help="Override the scene camera's height."),
         seed: int = typer.Option(None, "--seed", help="Camera noise seed."),
+        renderer: str = typer.Option("raycast", "--renderer", help="The camera's renderer: raycast or mitsuba."),
         ready_file: str = typer.Option(None, "--ready-file", help="Write {url, link, control} JSON here "
                                                                   "once serving."),
     ) -> None:
@@ -184,6 +210,7 @@ def register(sim_app: typer.Typer) -> None:
         from lightdome.sim.dome import DomeSettings, run_dome
 
         _scene(scene)  # fail early on a bad scene
+        _check_renderer(renderer)
         rig = None
         if config is not None:
             try:
@@ -197,5 +224,6 @@ def register(sim_app: typer.Typer) -> None:
         if time_scale is None:
             time_scale = rig.time_scale if rig else 1.0
         settings = DomeSettings(host=host, port=port, scene=scene, rig_config=str(config) if config else None,
-                                link=link, time_scale=time_scale, width=width, height=height, seed=seed)
+                                link=link, time_scale=time_scale, width=width, height=height, seed=seed,
+                                renderer=renderer)
         run_dome(settings, ready_file=ready_file)
