@@ -1,4 +1,4 @@
-"""Pin the conventions of DESIGN.md: Euler order, λ, patch frames, local angles."""
+"""Pin the conventions of docs/design.md: Euler order, λ, patch frames, local angles."""
 
 import numpy as np
 import pytest

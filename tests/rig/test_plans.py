@@ -29,7 +29,7 @@ def _path_time(poses, start):
     return total
 
 
-@pytest.mark.parametrize("name,frames", [("tiny-8", 8), ("small-24", 24), ("paper-72", 72)])
+@pytest.mark.parametrize("name,frames", [("tiny-8", 8), ("small-24", 24), ("paper-72", 72), ("dense-384", 384)])
 def test_builtins_have_their_frame_counts_and_fit_the_default_rig(name, frames):
     plan = builtin_plan(name)
     plan.check_limits(RIG)

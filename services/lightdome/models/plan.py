@@ -4,7 +4,8 @@ A plan is either an axis grid (the Cartesian product of per-axis values) or an e
 Poses are ordered to minimise travel time (greedy nearest neighbour under the servo profile model, then
 2-opt), unless ``order: as-given``. :func:`estimate_plan` predicts frame count and duration before a run.
 
-Built-in plans: ``tiny-8``, ``small-24`` (tests, demos) and ``paper-72`` (72 frames like the paper's can).
+Built-in plans: ``tiny-8``, ``small-24`` (tests, demos), ``paper-72`` (72 frames like the paper's can) and
+``dense-384`` (denser views and lamp angles, λ 15–75°).
 """
 
 from __future__ import annotations
@@ -275,6 +276,13 @@ BUILTIN_PLANS: dict[str, dict] = {
         "description": "72 frames like the paper's can capture: 12 turns (30° steps) x 3 tilts x 2 lamp angles.",
         "grid": {"alpha": {"start": -165, "stop": 165, "step": 30}, "beta": [0, 30, 60], "gamma": 0,
                  "lambda": [30, 60]},
+    },
+    "dense-384": {
+        "name": "dense-384",
+        "description": "384 frames of denser view and light coverage: 24 turns (15° steps) x 4 tilts "
+                       "(0-60°) x 4 lamp angles (15-75°, beyond paper-72's 30-60°).",
+        "grid": {"alpha": {"start": -172.5, "stop": 172.5, "step": 15}, "beta": [0, 20, 40, 60], "gamma": 0,
+                 "lambda": [15, 35, 55, 75]},
     },
 }
 

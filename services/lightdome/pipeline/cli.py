@@ -64,7 +64,8 @@ def register(app: typer.Typer) -> None:
     @app.command("process")
     def process_cmd(
         capture: str = typer.Argument(..., help="capture store (zarr), opened read-only"),
-        scan: str = typer.Option(..., "--scan", help="range scan mesh (PLY)"),
+        scan: str | None = typer.Option(None, "--scan", help="range scan mesh (PLY); default: the scan the "
+                                       "capture session took, written beside --out as <out>.scan.ply"),
         out: str = typer.Option(..., "--out", help="BTF store to write (zarr)"),
         eager: bool = typer.Option(False, "--eager", help="run every stage in this process (no broker)"),
         broker: str | None = typer.Option(None, "--broker", help="Celery broker URL"),
@@ -83,6 +84,8 @@ def register(app: typer.Typer) -> None:
         from lightdome.models.jobs import JobRequest, PipelineParams
         from lightdome.pipeline import stages
 
+        if scan is None:
+            scan = _scan_from_capture(capture, out)
         p = json.loads(params) if params else {}
         if n_patches:
             p["n_patches"] = n_patches
@@ -193,3 +196,27 @@ def register(app: typer.Typer) -> None:
 
         s = _settings(redis, broker, prefix).model_copy(update={"host": host, "port": port})
         uvicorn.run(create_app(s), host=host, port=port)
+
+
+def _scan_from_capture(capture: str, out: str) -> str:
+    """Write the capture's own range scan beside ``out`` (``<out>.scan.ply``) and return its path."""
+    from pathlib import Path
+
+    from lightdome.pipeline import stages
+
+    try:
+        data = stages.open_capture(capture).scan()
+    except stages.JobInputError as exc:
+        typer.echo(f"job failed: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    if not data:
+        typer.echo(f"capture {capture!r} holds no range scan; pass --scan SCAN.ply", err=True)
+        raise typer.Exit(2)
+    if "://" in out:
+        typer.echo("with an object-storage --out, pass --scan SCAN.ply", err=True)
+        raise typer.Exit(2)
+    path = Path(out[:-5] if out.endswith(".zarr") else out).with_name(Path(out).name.removesuffix(".zarr") + ".scan.ply")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    typer.echo(f"scan: the capture's own, written to {path}")
+    return str(path)
