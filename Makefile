@@ -9,8 +9,9 @@ PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
 PYTHON ?= python3
 # Debian packages: libusb for Open3D, EGL/GL + Mesa for headless pyrender, chromium for browser tests,
-# redis-server for the test suite and for `lightdome up --redis`.
-SYSTEM_PACKAGES := libusb-1.0-0 libegl1 libgl1 libegl-mesa0 libgomp1 chromium redis-server
+# redis-server for the test suite and for `lightdome up --redis`, libllvm19 for Mitsuba's llvm_ad_rgb variant
+# (the second truth renderer, lightdome.sim.mitsuba_truth).
+SYSTEM_PACKAGES := libusb-1.0-0 libegl1 libgl1 libegl-mesa0 libgomp1 chromium redis-server libllvm19
 export PYOPENGL_PLATFORM ?= egl
 
 .PHONY: up test bench setup system-deps venv lint schemas check-schemas clean

@@ -148,6 +148,9 @@ class MitsubaBsdf(_M):
                           "base_color), RGB in [0, 1]; paths resolve against the scene file's folder")
     bsdfs: list[MitsubaBsdf] = Field(default_factory=list, max_length=2,
                                      description="blendbsdf: the two BSDFs it mixes")
+    weight_map: TextureSpec | None = Field(
+        None, description="blendbsdf: a map of the weight in [0, 1] (its luminance), e.g. a band or a "
+                          "label printed on the body; instead of the 'weight' parameter")
 
     @model_validator(mode="after")
     def _check(self):
@@ -162,7 +165,11 @@ class MitsubaBsdf(_M):
                 raise ValueError(f"mitsuba blendbsdf needs exactly two 'bsdfs', got {len(self.bsdfs)}")
             if self.reflectance is not None:
                 raise ValueError("mitsuba blendbsdf takes no 'reflectance' texture (give it to the bsdfs)")
-        elif self.bsdfs:
+            if self.weight_map is not None and "weight" in self.params:
+                raise ValueError("mitsuba blendbsdf: give the 'weight' parameter or a 'weight_map', not both")
+        elif self.weight_map is not None:
+            raise ValueError(f"'weight_map' is only for mitsuba blendbsdf, not {self.type}")
+        if self.type != "blendbsdf" and self.bsdfs:
             raise ValueError(f"'bsdfs' is only for mitsuba blendbsdf, not {self.type}")
         if self.reflectance is not None and self.reflectance.gray:
             raise ValueError("a mitsuba reflectance texture is RGB: 'gray' must be false")

@@ -155,6 +155,9 @@ def bsdf_dict(spec: MitsubaBsdf, base_dir: str | None) -> dict:
     if spec.type == "blendbsdf":
         d["bsdf_0"] = bsdf_dict(spec.bsdfs[0], base_dir)
         d["bsdf_1"] = bsdf_dict(spec.bsdfs[1], base_dir)
+        if spec.weight_map is not None:
+            w = _texture(spec.weight_map.model_copy(update={"gray": True}), base_dir)
+            d["weight"] = w if isinstance(w, dict) else float(w[0])
         d.setdefault("weight", 0.5)
     elif spec.reflectance is not None:
         t = _texture(spec.reflectance, base_dir)

@@ -95,6 +95,16 @@ def _dog() -> dict:
 
 
 BUILTINS = {"can": _can, "cloth": _cloth, "dog": _dog}
+# Scene files shipped with the package (YAML), loadable by name too: load_scene("can-ggx")
+SCENE_FILES = Path(__file__).parent / "scene_files"
+
+
+def scene_file(name: str) -> Path | None:
+    """The shipped scene file ``scene_files/<name>.yaml``, or None."""
+    if not name or "/" in name or "\\" in name or name.startswith("."):
+        return None
+    path = SCENE_FILES / f"{name}.yaml"
+    return path if path.is_file() else None
 
 
 def list_scenes() -> list[tuple[str, str]]:
@@ -103,7 +113,8 @@ def list_scenes() -> list[tuple[str, str]]:
 
 
 def load_scene(name_or_path: str | Path | Scene | dict) -> Scene:
-    """A scene from a built-in name (``cloth``, ``can``, ``dog``), a YAML/JSON file, a dict or a Scene.
+    """A scene from a built-in name (``cloth``, ``can``, ``dog``), a YAML/JSON file, the name of a shipped
+    scene file (``scene_files/<name>.yaml``, e.g. ``can-ggx``), a dict or a Scene.
 
     Raises ``ValueError`` naming the built-ins when the name is neither a built-in nor an existing file.
     """
@@ -117,6 +128,11 @@ def load_scene(name_or_path: str | Path | Scene | dict) -> Scene:
     path = Path(key)
     if path.is_file():
         return Scene.from_file(path)
+    shipped = scene_file(key)
+    if shipped is not None:
+        return Scene.from_file(shipped)
     if key.lstrip().startswith("{"):
         return Scene.model_validate(json.loads(key))
-    raise ValueError(f"unknown scene {key!r}: not a built-in ({', '.join(BUILTINS)}) and not a file")
+    shipped_names = sorted(p.stem for p in SCENE_FILES.glob("*.yaml"))
+    raise ValueError(f"unknown scene {key!r}: not a built-in ({', '.join(BUILTINS)}), not a shipped scene "
+                     f"file ({', '.join(shipped_names)}) and not a file")
