@@ -4,12 +4,15 @@ They follow the documented APIs of the real services (``lightdome.models.session
 ``.render_request``) with the same request models, so validation errors look the same, but they do no
 hardware, no processing and no rendering: a session adds a small synthetic frame every
 ``--frame-interval`` seconds, a job walks through the pipeline's stages and then "publishes" an object,
-a render is a PNG whose pixels follow the request (so moving a slider changes the image).
+a render is a PNG whose pixels follow the request (so moving a slider changes the image); with
+``?alpha=true`` RGBA, alpha 255 on the object's disc, and the ``X-Lightdome-Coverage`` header of the real
+service (``lightdome.render.btfdata.coverage``) against the directions of a paper-72 capture.
 
 One process serves all three under /rig, /jobs and /render, sharing state, so a finished job's object
 shows up in the render service. Run: ``python tests/web/standins.py --port P --token T``.
 Also ``python tests/web/standins.py truth --scene S --request R.json -o out.png`` stands in for
-``lightdome sim truth`` (the same picture as the render, slightly perturbed, so PSNR is finite).
+``lightdome sim truth`` (the same picture as the render with noise on the object and a disc a little
+larger, so PSNR is finite and the object mask is the union of two; ``--alpha``: RGBA as the real one).
 """
 
 from __future__ import annotations
@@ -41,14 +44,38 @@ AXES = {"alpha": (1, -180, 180), "beta": (2, -90, 90), "gamma": (3, -180, 180), 
 PLANS = {"tiny-6": 6, "small-12": 12, "paper-72": 72}
 
 
-def png(arr: np.ndarray) -> bytes:
+def png(arr: np.ndarray, alpha: np.ndarray | None = None) -> bytes:
+    """8-bit PNG of ``arr`` (H, W, 3); with ``alpha`` ((H, W) bool) RGBA, A = 255 where True, else 0."""
     buf = io.BytesIO()
-    Image.fromarray(arr.astype(np.uint8)).save(buf, format="PNG")
+    arr = arr.astype(np.uint8)
+    if alpha is not None:
+        arr = np.dstack([arr, np.where(alpha, 255, 0).astype(np.uint8)])
+    Image.fromarray(arr).save(buf, format="PNG")
     return buf.getvalue()
 
 
-def picture(req: RenderRequest, jitter: int = 0) -> np.ndarray:
-    """A deterministic image of a request: a disc lit from the lamp direction, warped by bend/twist."""
+def paper72_directions() -> tuple[np.ndarray, np.ndarray]:
+    """Unit view and lamp directions in the object frame of a paper-72 capture (α = −165 + 30k, β 0/30/60,
+    λ 30/60), what a real store's samples/camera_position and samples/lamp_position give."""
+    from lightdome.core.conventions import lamp_direction, normalize, object_rotation
+
+    views, lamps = [], []
+    for a in range(-165, 180, 30):
+        for b in (0.0, 30.0, 60.0):
+            for lam in (30.0, 60.0):
+                R = object_rotation(a, b, 0.0)
+                views.append(R.T @ [0.0, 0.0, 1.0])
+                lamps.append(R.T @ lamp_direction(lam))
+    return normalize(np.array(views)), normalize(np.array(lamps))
+
+
+CAPTURED = paper72_directions()
+COVERAGE_THRESHOLD_DEG = 25.0  # the real service's default (RenderSettings.coverage_threshold_deg)
+
+
+def picture(req: RenderRequest, jitter: int = 0, grow: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """A deterministic image of a request: a disc lit from the lamp direction, warped by bend/twist; and
+    its object mask. ``jitter``: noise of ±jitter on the object's pixels; ``grow``: a larger disc."""
     w, h = req.camera.width, req.camera.height
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     u, v = (xx - w / 2) / (w / 2), (yy - h / 2) / (h / 2)
@@ -57,11 +84,12 @@ def picture(req: RenderRequest, jitter: int = 0) -> np.ndarray:
     u = u + 0.004 * bend * v * v
     ang = np.deg2rad(twist) * v * 0.5
     u, v = u * np.cos(ang) - v * np.sin(ang) * 0.2, v
-    inside = u * u + v * v < 0.6
+    r2 = 0.6 + grow
+    inside = u * u + v * v < r2
     light = np.asarray(req.lights[0].direction or req.lights[0].position, dtype=np.float32)
     light /= np.linalg.norm(light) + 1e-9
     cam = np.asarray(req.camera.position, dtype=np.float32)
-    z = np.sqrt(np.clip(0.6 - u * u - v * v, 0, None))
+    z = np.sqrt(np.clip(r2 - u * u - v * v, 0, None))
     shade = np.clip(u * light[0] - v * light[1] + z * light[2], 0, 1)
     stripes = 0.5 + 0.5 * np.sin(8 * u + cam[0] / 60.0)
     img = np.zeros((h, w, 3), np.float32)
@@ -70,8 +98,8 @@ def picture(req: RenderRequest, jitter: int = 0) -> np.ndarray:
     img[..., 2] = 120 * shade * (1 - stripes) + 40 * shade
     img[~inside] = 0
     if jitter:
-        img = img + np.random.default_rng(0).integers(-jitter, jitter + 1, img.shape)
-    return np.clip(img, 0, 255)
+        img[inside] += np.random.default_rng(0).integers(-jitter, jitter + 1, img.shape)[inside]
+    return np.clip(img, 0, 255), inside
 
 
 def write_capture(url: str, n: int) -> None:
@@ -342,6 +370,8 @@ def jobs_router(world: World, auth) -> APIRouter:
         return {"images_per_patch": {"fit": 2, "pca": 4.1, "total": 6.1, "no_clamp": 7.9, "pca_only": 6.4},
                 "compression_ratio": 11.3, "silhouette_iou": 0.97, "hull_iou": 0.91,
                 "alignment": {"rotation_error_deg": 0.12, "translation_error_mm": 0.18},
+                # the pipeline's fit PSNR over observed object texels (quality_report's fit_psnr_object_db)
+                "fit_psnr_object_db": 31.42,
                 "timings_s": {s: 0.1 for s in STAGES}}
 
     def status(j: dict) -> dict:
@@ -424,11 +454,16 @@ def render_router(world: World) -> APIRouter:
         return world.objects[oid]
 
     @r.post("/v1/objects/{oid}/renders")
-    def renders(oid: str, req: RenderRequest):
+    def renders(oid: str, req: RenderRequest, alpha: bool = False):
+        from lightdome.render.btfdata import coverage
+
         if oid not in world.objects:
             raise HTTPException(404, f"unknown object {oid!r}")
         time.sleep(0.05)  # a render takes a moment, so coalescing has something to do
-        return Response(png(picture(req)), media_type="image/png")
+        img, mask = picture(req)
+        cov = coverage(*CAPTURED, req, COVERAGE_THRESHOLD_DEG)
+        return Response(png(img, mask if alpha else None), media_type="image/png",
+                        headers={"X-Lightdome-Coverage": cov.header(), "X-Object-Id": oid})
 
     return r
 
@@ -450,12 +485,14 @@ def truth_main(argv: list[str]) -> int:
     p.add_argument("--scene", required=True)
     p.add_argument("--request", required=True)
     p.add_argument("-o", "--out", required=True)
+    p.add_argument("--alpha", action="store_true")
     a = p.parse_args(argv)
     if a.scene not in ("can", "cloth", "dog"):
         print(f"error: unknown scene {a.scene!r}", file=sys.stderr)
         return 2
     req = RenderRequest.model_validate_json(open(a.request).read())
-    open(a.out, "wb").write(png(picture(req, jitter=3)))
+    img, mask = picture(req, jitter=3, grow=0.02)
+    open(a.out, "wb").write(png(img, mask if a.alpha else None))
     return 0
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
 import pytest
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
@@ -89,6 +90,9 @@ def test_whole_flow_capture_process_object_render(page, stack, artifacts_dir):
     expect(page.locator("#job-state")).to_have_text("succeeded", timeout=30_000)
     expect(page.locator("#chart-residuals")).to_be_visible()
     expect(page.locator("#chart-ranks")).to_be_visible()
+    # the one PSNR of the quality report, named for what it measures
+    expect(page.locator("#fit-psnr")).to_have_text("31.42 dB")
+    expect(page.locator("#job-detail")).to_contain_text("fit PSNR (captured samples, object texels)")
     page.screenshot(path=str(artifacts_dir / "jobs.png"), full_page=True)
 
     page.goto("/#/objects")
@@ -97,6 +101,8 @@ def test_whole_flow_capture_process_object_render(page, stack, artifacts_dir):
     expect(table).to_contain_text("6.96")  # the paper's column
     expect(table).to_contain_text("6.10")  # this store's total
     expect(page.locator("#provenance")).to_contain_text("flow1")
+    expect(page.locator("#object-detail")).to_contain_text("fit PSNR (captured samples, object texels)")
+    expect(page.locator("#fit-psnr")).to_have_text("31.42 dB")
     page.screenshot(path=str(artifacts_dir / "objects.png"), full_page=True)
 
     page.click("text=Render this object")
@@ -116,7 +122,7 @@ def test_whole_flow_capture_process_object_render(page, stack, artifacts_dir):
     assert sent < before + 15, f"{sent} renders for 15 slider steps: requests were not coalesced"
     expect(page.locator("#psnr")).to_contain_text("dB", timeout=30_000)
     psnr = float(page.locator("#psnr").get_attribute("data-psnr"))
-    assert 20 < psnr < 80  # truth stand-in = render + small noise
+    assert 20 < psnr < 80  # truth stand-in = render + small noise on the object
     with page.expect_download() as dl:
         page.click("#download")
     assert dl.value.suggested_filename == "render.png"
@@ -248,3 +254,159 @@ def test_live_stream_reconnects_after_a_backend_restart(page, stack):
     wait_for(lambda: healthy(f"{stack.backends}/rig/healthz"), 60, what="stand-ins back")
     expect(state).to_have_text("· live", timeout=30_000)
     expect(page.locator("#banner")).to_be_hidden(timeout=10_000)
+
+
+# ---- the Render page's scores and coverage warning (web/js/metrics.js, docs/dashboard.md) -----------------
+def make_object(stack, name: str) -> None:
+    """A finished capture processed into an object of the stand-in render service, over HTTP (no browser)."""
+    import httpx
+
+    from tests.conftest import wait_for
+
+    auth = {"Authorization": f"Bearer {stack.token}"}
+    r = httpx.post(f"{stack.web}/api/rig/v1/sessions", json={"name": f"{name}-s", "plan": "tiny-6"}, headers=auth)
+    assert r.status_code == 200, r.text
+    wait_for(lambda: httpx.get(f"{stack.web}/api/rig/v1/sessions/{name}-s").json()["state"] == "finished", 30,
+             what="the session")
+    job = httpx.post(f"{stack.web}/api/process", json={"session": f"{name}-s", "object": name}, headers=auth).json()
+    wait_for(lambda: httpx.get(f"{stack.web}/api/jobs/v1/jobs/{job['id']}").json()["state"] == "succeeded", 30,
+             what="the job")
+
+
+def _synthetic_pair():
+    """Render and truth (40×30 RGBA) with a known answer. Render: a 20×15 object of value 100, and one
+    background pixel (alpha 0) of value 30 that only the whole frame counts. Truth: the same object at
+    110 and one more column of object (value 50) where the render shows background."""
+    a = np.zeros((30, 40, 4), np.uint8)
+    b = np.zeros((30, 40, 4), np.uint8)
+    a[5:20, 5:25] = (100, 100, 100, 255)
+    b[5:20, 5:25] = (110, 110, 110, 255)
+    b[5:20, 25] = (50, 50, 50, 255)
+    a[0, 0] = (30, 30, 30, 0)
+    # the known answer: 300 pixels off by 10 and 15 off by 50, R, G, B
+    mse = (300 * 100 + 15 * 2500) / 315
+    return a, b, 10 * np.log10(255 ** 2 / mse)
+
+
+def test_compare_scores_a_known_pair_exactly(page, stack):
+    """compare() of the Render page on a synthetic pair with a known MSE over a known mask, both from
+    ImageData and through the page's PNG decoder, against the Python reference (tests/web/metric.py)."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    from tests.web import metric
+
+    a, b, expected = _synthetic_pair()
+    ref = metric.scores(a, b)
+    assert ref["psnr_object"] == pytest.approx(expected, abs=1e-9)  # 24.823 dB
+    pngs = []
+    for arr in (a, b):
+        buf = io.BytesIO()
+        Image.fromarray(arr, "RGBA").save(buf, format="PNG")
+        pngs.append(base64.b64encode(buf.getvalue()).decode())
+    page.goto("/#/rig")
+    got = page.evaluate("""async ([a, b, pngs]) => {
+        const { compare, parseCoverage, coverageWarnings } = await import('/js/pages/render.js');
+        const { decodePng } = await import('/js/png.js');
+        const img = (x) => ({ width: 40, height: 30, data: new Uint8ClampedArray(x) });
+        const fromData = compare(img(a), img(b));
+        const bytes = (s) => Uint8Array.from(atob(s), (c) => c.charCodeAt(0)).buffer;
+        const [pa, pb] = await Promise.all(pngs.map((s) => decodePng(bytes(s))));
+        const canvas = document.createElement('canvas');
+        const fromPng = compare(pa, pb, canvas);
+        const c = parseCoverage('view=3.0; light=4.0,31.6; pair=5.0,33.0; threshold=25; outside=true');
+        const strip = (s) => ({ psnrObject: s.psnrObject, ssimObject: s.ssimObject, psnrFrame: s.psnrFrame,
+                               objectPixels: s.objectPixels, box: s.box });
+        return { fromData: strip(fromData), fromPng: strip(fromPng), canvas: [canvas.width, canvas.height],
+                 warnings: coverageWarnings(c),
+                 inside: coverageWarnings(parseCoverage('view=3; light=4; pair=5; threshold=25; outside=false')) };
+    }""", [a.ravel().tolist(), b.ravel().tolist(), pngs])
+    for s in (got["fromData"], got["fromPng"]):
+        assert s["objectPixels"] == ref["object_pixels"] == 315
+        assert s["psnrObject"] == pytest.approx(ref["psnr_object"], abs=1e-9)
+        assert s["psnrFrame"] == pytest.approx(ref["psnr_frame"], abs=1e-9)  # the alpha-0 pixel counted
+        assert s["ssimObject"] == pytest.approx(ref["ssim_object"], abs=1e-9)
+        assert s["box"] == {"x0": 1, "y0": 1, "x1": 30, "y1": 24}  # the object's box grown by 4 px
+    assert ref["psnr_frame"] > ref["psnr_object"] + 4  # the shared background inflates the whole frame
+    assert got["canvas"] == [40, 30]
+    assert got["warnings"] == ["Lamp 2 is 32° from any captured lamp direction: the render extrapolates."]
+    assert got["inside"] is None
+
+
+def _shown_pair(page, stack):
+    """The render and the truth of the request on show, fetched again over HTTP (both are deterministic)."""
+    import httpx
+
+    from tests.web import metric
+
+    req = page.evaluate("window.lightdomeRender.shown()")
+    oid = page.locator("#render-object").input_value()
+    r = httpx.post(f"{stack.web}/api/render/v1/objects/{oid}/renders?alpha=true", json=req, timeout=30)
+    t = httpx.post(f"{stack.web}/api/truth?alpha=true", json={"scene": "can", "request": req}, timeout=60)
+    assert r.status_code == 200 and t.status_code == 200
+    return metric.decode(r.content), metric.decode(t.content), r.headers
+
+
+def test_render_page_shows_object_psnr_of_the_pair_on_show(page, stack, artifacts_dir):
+    from tests.web import metric
+
+    make_object(stack, "obj1")
+    page.goto("/#/render/obj1")
+    psnr = page.locator("#psnr")
+    expect(psnr).to_contain_text("Object PSNR", timeout=30_000)
+    expect(psnr).to_have_attribute("data-psnr", re.compile(r"\d"))
+    page.wait_for_function("!window.lightdomeRender.renderQ.busy && !window.lightdomeRender.truthQ.busy")
+    render, truth, headers = _shown_pair(page, stack)
+    assert render.shape[2] == 4 and set(np.unique(render[..., 3])) == {0, 255}
+    ref = metric.scores(render, truth)
+    assert float(psnr.get_attribute("data-psnr")) == pytest.approx(ref["psnr_object"], abs=1e-6)
+    assert float(psnr.get_attribute("data-ssim")) == pytest.approx(ref["ssim_object"], abs=1e-6)
+    assert float(psnr.get_attribute("data-psnr-frame")) == pytest.approx(ref["psnr_frame"], abs=1e-6)
+    assert ref["psnr_frame"] > ref["psnr_object"]  # the black background is shared
+    expect(psnr).to_contain_text(f"{ref['psnr_object']:.2f} dB")
+    expect(page.locator("#psnr-frame")).to_contain_text(f"Whole frame {ref['psnr_frame']:.2f} dB")
+    # the default lamp and camera lie inside a paper-72 capture's directions: no warning
+    cov = page.locator("#coverage")
+    expect(cov).to_have_attribute("data-outside", "false")
+    expect(cov).to_contain_text("Within the captured directions")
+    assert "x-lightdome-coverage" in headers  # the gateway passes the render service's header through
+    page.screenshot(path="/tmp/render-page.png", full_page=True)
+    page.screenshot(path=str(artifacts_dir / "render-scores.png"), full_page=True)
+
+
+def test_render_page_warns_for_a_lamp_outside_the_coverage(page, stack, artifacts_dir):
+    make_object(stack, "obj2")
+    page.goto("/#/render/obj2")
+    cov = page.locator("#coverage")
+    expect(cov).to_have_attribute("data-outside", "false", timeout=30_000)
+    page.fill("#slider-lamp_el", "89")  # the lamp straight above: a paper-72 capture never lit from there
+    expect(cov).to_have_attribute("data-outside", "true")
+    expect(cov).to_contain_text(re.compile(r"Lamp 1 is 3\d° from any captured lamp direction: the render extrapolates"))
+    expect(cov).to_have_attribute("role", "alert")
+    page.wait_for_function("!window.lightdomeRender.renderQ.busy && !window.lightdomeRender.truthQ.busy")
+    page.screenshot(path="/tmp/render-warning.png", full_page=True)
+    page.screenshot(path=str(artifacts_dir / "render-warning.png"), full_page=True)
+    page.fill("#slider-lamp_el", "40")
+    expect(cov).to_have_attribute("data-outside", "false")
+
+
+def test_render_failure_clears_the_scores(page, stack, artifacts_dir):
+    make_object(stack, "obj3")
+    page.goto("/#/render/obj3")
+    psnr = page.locator("#psnr")
+    expect(psnr).to_have_attribute("data-psnr", re.compile(r"\d"), timeout=30_000)
+    page.route("**/renders*", lambda route: route.fulfill(
+        status=503, content_type="application/json", body='{"detail": "render service is busy; retry later"}'))
+    page.fill("#slider-bend", "20")
+    expect(page.locator("#render-status")).to_contain_text("busy")
+    expect(psnr).to_have_text("No comparison: the render failed.")
+    assert psnr.get_attribute("data-psnr") is None
+    expect(page.locator("#psnr-frame")).to_have_text("")
+    expect(page.locator("#coverage")).to_have_text("")
+    assert page.locator("#render-img").get_attribute("src") is None
+    page.screenshot(path=str(artifacts_dir / "render-failed.png"), full_page=True)
+    page.unroute("**/renders*")
+    page.fill("#slider-bend", "25")
+    expect(psnr).to_have_attribute("data-psnr", re.compile(r"\d"), timeout=30_000)

@@ -9,6 +9,7 @@ import re
 import threading
 
 import httpx
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from PIL import Image
@@ -124,6 +125,18 @@ def test_truth_renders_png_and_validates(stack):
     assert r.status_code == 422 and "unknown scene" in r.json()["detail"]
     with TestClient(create_app(GatewaySettings(mode="hardware"))) as c:
         assert c.post("/api/truth", json={"scene": "can", "request": REQ}).status_code == 404
+
+
+def test_truth_with_alpha_is_rgba_with_the_object_coverage(stack):
+    plain = Image.open(io.BytesIO(httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": REQ},
+                                             timeout=60).content))
+    r = httpx.post(f"{stack.web}/api/truth?alpha=true", json={"scene": "can", "request": REQ}, timeout=60)
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    rgba = Image.open(io.BytesIO(r.content))
+    assert plain.mode == "RGB" and rgba.mode == "RGBA"  # RGB stays the default
+    a = np.asarray(rgba)
+    assert set(np.unique(a[..., 3])) == {0, 255}
+    assert np.array_equal(a[..., :3], np.asarray(plain))
 
 
 def test_process_turns_a_finished_session_into_a_job(stack):

@@ -31,7 +31,15 @@ export const JOBS = {
 export const RENDER = {
   objects: "/v1/objects",
   object: (id) => `/v1/objects/${encodeURIComponent(id)}`,
-  renders: (id) => `/v1/objects/${encodeURIComponent(id)}/renders`,
+  renders: (id) => `/v1/objects/${encodeURIComponent(id)}/renders`, // POST RenderRequest; ?alpha=true: RGBA PNG
 };
+
+// The gateway's own endpoints (not proxied).
+export const GATEWAY = {
+  truth: "/api/truth",               // POST {scene, request}; ?alpha=true: RGBA PNG (alpha = object)
+};
+
+// Response header of a render: angles from the request's camera and lamps to the captured directions.
+export const COVERAGE_HEADER = "X-Lightdome-Coverage";
 
 export const api = (service, path) => `/api/${service}${path}`;

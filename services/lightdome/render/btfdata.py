@@ -236,15 +236,16 @@ class Coverage:
 
 def coverage(view_dirs: np.ndarray, light_dirs: np.ndarray, request, threshold_deg: float) -> Coverage:
     """:class:`Coverage` of a :class:`~lightdome.models.render_request.RenderRequest` against captured unit
-    directions (:func:`captured_directions`). The request's view direction is from the object frame's origin
-    to the camera; a point lamp's from the origin to its position; a distant lamp's its ``direction``. The
-    undeformed object frame: a deformation is not accounted for."""
+    directions (:func:`captured_directions`). The request's view direction is ``camera.position −
+    camera.look_at`` (towards the camera; as ``lightdome evaluate`` measures its view gap); a point lamp's from
+    the origin to its position; a distant lamp's its ``direction``. Directions are in the undeformed object
+    frame: a deformation is not accounted for."""
     from lightdome.core.conventions import normalize
 
     def angles(d: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         return np.degrees(np.arccos(np.clip(dirs @ d, -1.0, 1.0)))
 
-    v = normalize(np.asarray(request.camera.position, np.float64))
+    v = normalize(np.subtract(request.camera.position, request.camera.look_at, dtype=np.float64))
     to_view = angles(v, view_dirs)
     light, pair = [], []
     for li in request.lights:

@@ -2,9 +2,10 @@
 
 ``/api/rig/*``, ``/api/jobs/*`` and ``/api/render/*`` are reverse-proxied with httpx to the rig service,
 the job API and the render service; responses (SSE streams included) are streamed through unbuffered.
-The browser only ever talks to this origin, so no CORS is needed. When a backend is unset the answer is
-503, when it cannot be reached 502, when it is too slow 504 -- always JSON with a ``detail`` that says
-which service and why, so the dashboard can show it.
+The browser only ever talks to this origin, so no CORS is needed: every response header of a backend but
+the hop-by-hop ones reaches the page (the render service's ``X-Lightdome-Coverage`` included). When a
+backend is unset the answer is 503, when it cannot be reached 502, when it is too slow 504 -- always JSON
+with a ``detail`` that says which service and why, so the dashboard can show it.
 
 Besides the proxy: ``/healthz`` (this gateway plus every backend's ``/healthz``), ``/metrics``
 (Prometheus), ``/api/config`` (what the dashboard needs to know), ``/api/auth/check`` (is this token
@@ -197,8 +198,9 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
     # ----------------------------------------------------------------- ground truth (sim mode)
     @app.post("/api/truth", tags=["dashboard"], response_class=Response,
               responses={200: {"content": {"image/png": {}}}})
-    async def truth(request: Request):
-        """The simulator's exact image for a render request (``lightdome sim truth``), PNG."""
+    async def truth(request: Request, alpha: bool = False):
+        """The simulator's exact image for a render request (``lightdome sim truth``), PNG; ``?alpha=true``:
+        RGBA with alpha 255 on the object's pixels and 0 elsewhere (``--alpha``), as the render service's."""
         if settings.mode != "sim":
             return _error(404, "ground truth exists only on the simulated dome (gateway mode is hardware)")
         try:
@@ -217,7 +219,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
                                 status_code=503, headers={"Retry-After": "1"})
         async with truth_lock:
             t0 = time.perf_counter()
-            result = await _run_truth(settings, scene, body.request)
+            result = await _run_truth(settings, scene, body.request, alpha)
             metrics.truth_seconds.observe(time.perf_counter() - t0)
         return result
 
@@ -408,12 +410,14 @@ def extract_scan(store_url: str, ply_path: Path) -> bool:
     return True
 
 
-async def _run_truth(settings: GatewaySettings, scene: str, req: RenderRequest) -> Response:
-    """Run the simulator's truth renderer in a subprocess (it needs Open3D; keep it out of this process)."""
+async def _run_truth(settings: GatewaySettings, scene: str, req: RenderRequest, alpha: bool = False) -> Response:
+    """Run the simulator's truth renderer in a subprocess (it needs Open3D; keep it out of this process);
+    ``alpha``: an RGBA PNG with the object's coverage (``lightdome sim truth --alpha``)."""
     with tempfile.TemporaryDirectory(prefix="lightdome-truth-") as tmp:
         req_path, out_path = Path(tmp) / "request.json", Path(tmp) / "truth.png"
         req_path.write_text(req.model_dump_json())
-        argv = [*settings.truth_command, "--scene", scene, "--request", str(req_path), "-o", str(out_path)]
+        argv = [*settings.truth_command, "--scene", scene, "--request", str(req_path), "-o", str(out_path),
+                *(["--alpha"] if alpha else [])]
         try:
             proc = await asyncio.create_subprocess_exec(*argv, stdout=asyncio.subprocess.PIPE,
                                                         stderr=asyncio.subprocess.PIPE)

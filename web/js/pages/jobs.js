@@ -31,7 +31,12 @@ export function renderReport(box, report) {
       h("dt", {}, "Images per patch (fit / PCA / total)"), h("dd", {}, `${fmtNum(ipp.fit)} / ${fmtNum(ipp.pca)} / ${fmtNum(ipp.total)}`),
       h("dt", {}, "Compression ratio"), h("dd", {}, fmtNum(report.compression_ratio, 1)),
       h("dt", {}, "Silhouette IoU / hull IoU"), h("dd", {}, `${fmtNum(report.silhouette_iou, 3)} / ${fmtNum(report.hull_iou, 3)}`),
-      report.alignment ? [h("dt", {}, "Alignment error"), h("dd", {}, `${fmtNum(report.alignment.rotation_error_deg, 3)}° · ${fmtNum(report.alignment.translation_error_mm, 3)} mm`)] : []),
+      report.alignment ? [h("dt", {}, "Alignment error"), h("dd", {}, `${fmtNum(report.alignment.rotation_error_deg, 3)}° · ${fmtNum(report.alignment.translation_error_mm, 3)} mm`)] : [],
+      // the store's reconstruction against the samples it was built from, over observed object texels:
+      // a fit figure, not a render's score against the truth (the Render page has that), never whole-frame
+      typeof report.fit_psnr_object_db === "number" ? [
+        h("dt", {}, "fit PSNR (captured samples, object texels)"),
+        h("dd", { id: "fit-psnr", title: "PSNR of the store's reconstruction against the captured samples, over the object texels that were observed" }, `${fmtNum(report.fit_psnr_object_db, 2)} dB`)] : []),
     h("div", { class: "grid" },
       h("figure", {}, c1, h("figcaption", {}, "Residual error histogram (8-bit units)")),
       h("figure", {}, c2, h("figcaption", {}, "PCA rank per patch on the texture layout")),

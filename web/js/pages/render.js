@@ -3,9 +3,13 @@
 // Requests are coalesced: at most one render is in flight; while it runs, slider moves only replace
 // the *next* request, so a drag never queues stale renders and the last position is always rendered.
 // In simulated mode the ground truth is rendered for the same request beside it, with the difference
-// image and the PSNR computed here from the two PNGs.
+// image and the scores computed here from the two RGBA PNGs (web/js/metrics.js): object-pixel PSNR and
+// SSIM over the object's box first, whole-frame PSNR as a secondary figure. The render service's
+// X-Lightdome-Coverage header says whether the camera or a lamp lies outside the captured directions.
 import { call, fmtNum, h, showError } from "../api.js";
-import { RENDER, api } from "../endpoints.js";
+import { COVERAGE_HEADER, GATEWAY, RENDER, api } from "../endpoints.js";
+import { drawDifference, scores } from "../metrics.js";
+import { decodePng } from "../png.js";
 import { objectId } from "./objects.js";
 
 const SLIDERS = [
@@ -58,39 +62,37 @@ export class Coalescer {
   }
 }
 
-function loadImage(blob) {
-  return new Promise((resolve, reject) => {
-    const img = new Image();
-    img.onload = () => resolve(img);
-    img.onerror = () => reject(new Error("not an image"));
-    img.src = URL.createObjectURL(blob);
-  });
+/** Scores of render `a` against truth `b` (decoded PNGs or ImageData) and the difference image into
+ * `canvas` (when given): see web/js/metrics.js. */
+export function compare(a, b, canvas) {
+  const s = scores(a, b);
+  if (canvas) drawDifference(a, b, s.coverage ? s.mask : null, canvas);
+  return s;
 }
 
-/** Difference image |a − b| (amplified ×4) into `canvas`; returns the PSNR in dB of a against b. */
-export function compare(imgA, imgB, canvas) {
-  const w = imgA.naturalWidth, hgt = imgA.naturalHeight;
-  const get = (img) => {
-    const c = document.createElement("canvas"); c.width = w; c.height = hgt;
-    const g = c.getContext("2d"); g.drawImage(img, 0, 0, w, hgt);
-    return g.getImageData(0, 0, w, hgt).data;
-  };
-  const a = get(imgA), b = get(imgB);
-  canvas.width = w; canvas.height = hgt;
-  const g = canvas.getContext("2d");
-  const out = g.createImageData(w, hgt);
-  let se = 0;
-  for (let i = 0; i < a.length; i += 4) {
-    for (let k = 0; k < 3; k++) {
-      const d = a[i + k] - b[i + k];
-      se += d * d;
-      out.data[i + k] = Math.min(255, Math.abs(d) * 4);
+/** The X-Lightdome-Coverage header ("view=3.2; light=23.1,4.0; pair=…; threshold=25; outside=true") as
+ * {view, light: [], pair: [], threshold, outside}; null when absent or unreadable. */
+export function parseCoverage(text) {
+  if (!text) return null;
+  const kv = Object.fromEntries(text.split(";").map((p) => p.trim().split("=")).filter((p) => p.length === 2));
+  const list = (v) => (v ? v.split(",").map(Number) : []);
+  const out = { view: Number(kv.view), light: list(kv.light), pair: list(kv.pair), threshold: Number(kv.threshold), outside: kv.outside === "true" };
+  return isFinite(out.view) && isFinite(out.threshold) ? out : null;
+}
+
+/** Sentences for a coverage: what lies beyond the threshold, or null when everything is inside. */
+export function coverageWarnings(c) {
+  if (!c) return null;
+  const deg = (x) => `${Math.round(x)}°`;
+  const out = [];
+  if (c.view > c.threshold) out.push(`The camera is ${deg(c.view)} from any captured view direction: the render extrapolates.`);
+  c.light.forEach((x, i) => {
+    if (x > c.threshold) out.push(`Lamp ${i + 1} is ${deg(x)} from any captured lamp direction: the render extrapolates.`);
+    else if ((c.pair[i] ?? 0) > c.threshold && c.view <= c.threshold) {
+      out.push(`Lamp ${i + 1} with this camera is ${deg(c.pair[i])} from any captured lamp–camera pair: the render extrapolates.`);
     }
-    out.data[i + 3] = 255;
-  }
-  g.putImageData(out, 0, 0);
-  const mse = se / (w * hgt * 3);
-  return mse === 0 ? Infinity : 10 * Math.log10(255 * 255 / mse);
+  });
+  return out.length ? out : null;
 }
 
 export function mount(main, ctx, args) {
@@ -110,22 +112,27 @@ export function mount(main, ctx, args) {
   const status = h("p", { id: "render-status", "aria-live": "polite", class: "muted" }, "");
   const img = h("img", { id: "render-img", alt: "rendered object" });
   const download = h("a", { id: "download", download: "render.png", href: "#", "aria-disabled": "true" }, "Download PNG");
+  const coverageBox = h("p", { id: "coverage", "aria-live": "polite", class: "muted small" });
   const truthImg = h("img", { id: "truth-img", alt: "ground truth from the simulator" });
   const diff = h("canvas", { id: "diff", role: "img", "aria-label": "difference between render and truth" });
-  const psnr = h("p", { id: "psnr", "aria-live": "polite" });
+  const psnr = h("p", { id: "psnr", class: "headline", "aria-live": "polite" });
+  const psnrFrame = h("p", { id: "psnr-frame", class: "muted small" });
   const truthFig = h("figure", { hidden: !ctx.config.truth_available }, truthImg, h("figcaption", {}, "Ground truth (simulator)"));
-  const diffFig = h("figure", { hidden: !ctx.config.truth_available }, diff, h("figcaption", {}, "Difference ×4"), psnr);
+  const diffFig = h("figure", { hidden: !ctx.config.truth_available }, diff,
+    h("figcaption", {}, "Difference ×4 (dark blue: background in both)"));
+  const scoresBox = h("div", { id: "scores", hidden: !ctx.config.truth_available, role: "group", "aria-label": "render against the ground truth" },
+    psnr, psnrFrame);
 
   main.append(h("h1", {}, "Render"),
     h("div", { class: "grid" },
       h("div", { class: "card" },
         h("p", {}, h("label", { for: "render-object" }, "Object "), objSel, " ", h("label", { for: "render-size" }, "Size "), sizeSel),
         sliders, status, h("p", {}, download)),
-      h("div", { class: "card" }, h("div", { class: "renders" },
-        h("figure", {}, img, h("figcaption", {}, "Render (BTF store)")), truthFig, diffFig))));
+      h("div", { class: "card" }, scoresBox, h("div", { class: "renders" },
+        h("figure", {}, img, h("figcaption", {}, "Render (BTF store)"), coverageBox), truthFig, diffFig))));
 
   let objects = [];
-  let renderBlob = null, truthBlob = null, renderReq = null, truthReq = null;
+  let renderPng = null, truthPng = null, renderReq = null, truthReq = null;
   let renders = 0;
 
   const sceneOf = (id) => {
@@ -133,26 +140,62 @@ export function mount(main, ctx, args) {
     return o.scene_name ?? o.scene ?? o.provenance?.scene ?? ctx.config.scene ?? null;
   };
 
-  async function fetchPng(url, body, action) {
-    const resp = await call("", url, { body, raw: true, action });
-    return resp.blob();
+  /** POST `body` to `url`; the PNG decoded exactly (png.js) and the coverage header. */
+  async function fetchPng(url, body) {
+    const resp = await call("", url, { body, raw: true, action: false });
+    const blob = await resp.blob();
+    return { blob, png: await decodePng(blob), coverage: parseCoverage(resp.headers.get(COVERAGE_HEADER)) };
   }
 
-  async function updateDiff() {
-    // Compare only images of the same request, so the PSNR never mixes two slider positions.
-    if (!renderBlob || !truthBlob || renderReq !== truthReq) return;
-    const [a, b] = await Promise.all([loadImage(renderBlob), loadImage(truthBlob)]);
-    if (a.naturalWidth !== b.naturalWidth || a.naturalHeight !== b.naturalHeight) { psnr.textContent = "sizes differ"; return; }
-    const p = compare(a, b, diff);
-    psnr.textContent = `PSNR ${isFinite(p) ? fmtNum(p, 2) : "∞"} dB`;
-    psnr.dataset.psnr = p;
+  /** Remove the figures of an earlier pair, so nothing on the page scores images it does not show. */
+  function clearScores(message) {
+    psnr.textContent = message;
+    psnrFrame.textContent = "";
+    for (const k of ["psnr", "ssim", "psnrFrame", "objectPixels"]) delete psnr.dataset[k];
+    diff.width = 0; diff.height = 0;
+  }
+
+  function showCoverage(c) {
+    const warnings = coverageWarnings(c);
+    coverageBox.dataset.outside = warnings ? "true" : "false";
+    if (warnings) {
+      coverageBox.className = "coverage-warning";
+      coverageBox.setAttribute("role", "alert");
+      coverageBox.textContent = warnings.join(" ");
+    } else {
+      coverageBox.className = "muted small";
+      coverageBox.removeAttribute("role");
+      coverageBox.textContent = c ? `Within the captured directions: camera ${Math.round(c.view)}°, ` +
+        c.light.map((x, i) => `lamp ${i + 1} ${Math.round(x)}°`).join(", ") + ` from the nearest (limit ${c.threshold}°).` : "";
+    }
+  }
+
+  function updateDiff() {
+    // Compare only images of the same request, so the figures never mix two slider positions.
+    if (!renderPng || !truthPng) return;
+    if (renderReq !== truthReq) { clearScores("Comparing…"); return; }
+    const [a, b] = [renderPng, truthPng];
+    if (a.width !== b.width || a.height !== b.height) { clearScores("The render and the truth differ in size."); return; }
+    const s = compare(a, b, diff);
+    const db = (x) => (x === Infinity ? "∞" : fmtNum(x, 2));
+    if (s.psnrObject === null) {
+      psnr.textContent = s.coverage ? "No object in view: no object PSNR." : "The images carry no coverage: no object PSNR.";
+    } else {
+      psnr.textContent = `Object PSNR ${db(s.psnrObject)} dB · SSIM ${s.ssimObject === null ? "–" : fmtNum(s.ssimObject, 4)}`;
+      psnr.dataset.psnr = s.psnrObject;
+      if (s.ssimObject !== null) psnr.dataset.ssim = s.ssimObject;
+      psnr.dataset.objectPixels = s.objectPixels;
+    }
+    psnr.title = "PSNR over the pixels where the render or the truth shows the object; SSIM over the object's bounding box";
+    psnrFrame.textContent = `Whole frame ${db(s.psnrFrame)} dB (includes the black background both images share; ${s.objectPixels} object pixels of ${a.width * a.height})`;
+    psnr.dataset.psnrFrame = s.psnrFrame;
   }
 
   const renderQ = new Coalescer(
-    (req) => fetchPng(api("render", RENDER.renders(objSel.value)), req, false),
-    (blob, req) => {
+    (req) => fetchPng(api("render", `${RENDER.renders(objSel.value)}?alpha=true`), req),
+    ({ blob, png, coverage }, req) => {
       renders += 1;
-      renderBlob = blob; renderReq = req;
+      renderPng = png; renderReq = req;
       const url = URL.createObjectURL(blob);
       img.src = url;
       img.dataset.renders = renders;
@@ -160,13 +203,24 @@ export function mount(main, ctx, args) {
       download.removeAttribute("aria-disabled");
       status.textContent = `Rendered (${renders} so far).`;
       status.className = "muted";
+      showCoverage(coverage);
       updateDiff();
     },
-    (e) => { showError(e, status); });
+    (e) => {
+      // nothing may keep scoring or warning about an image that is not the current request's
+      renderPng = null; renderReq = null;
+      img.removeAttribute("src");
+      download.href = "#"; download.setAttribute("aria-disabled", "true");
+      showCoverage(null);
+      clearScores("No comparison: the render failed.");
+      showError(e, status);
+    });
   const truthQ = new Coalescer(
-    (req) => fetchPng("/api/truth", { scene: sceneOf(objSel.value), request: req }, false),
-    (blob, req) => { truthBlob = blob; truthReq = req; truthImg.src = URL.createObjectURL(blob); updateDiff(); },
-    (e) => { psnr.textContent = `No ground truth: ${e.message}`; });
+    (req) => fetchPng(`${GATEWAY.truth}?alpha=true`, { scene: sceneOf(objSel.value), request: req }),
+    ({ blob, png }, req) => {
+      truthPng = png; truthReq = req; truthImg.src = URL.createObjectURL(blob); updateDiff();
+    },
+    (e) => { truthPng = null; truthReq = null; truthImg.removeAttribute("src"); clearScores(`No ground truth: ${e.message}`); });
 
   function request() {
     if (!objSel.value) return;
@@ -192,6 +246,7 @@ export function mount(main, ctx, args) {
   objSel.addEventListener("change", request);
   sizeSel.addEventListener("change", request);
   loadObjects();
-  window.lightdomeRender = { renderQ, truthQ }; // inspected by the browser tests (requests sent)
+  // inspected by the browser tests: requests sent, and the request of the image on show
+  window.lightdomeRender = { renderQ, truthQ, shown: () => renderReq };
   return () => { delete window.lightdomeRender; };
 }
