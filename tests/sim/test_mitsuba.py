@@ -143,8 +143,8 @@ def test_lambert_patch_same_value_in_both(light, falloff):
     obj = (a.labels == LABEL_OBJECT) & (b.labels == LABEL_OBJECT) & np.isfinite(a.depth)
     assert obj.mean() > 0.5
     lambert = a.linear[obj] / _as_diffuse_factor(nl[obj], nv[obj])[:, None]
-    assert np.mean(b.linear[obj]) == pytest.approx(np.mean(lambert), rel=0.01)
-    np.testing.assert_allclose(b.linear[obj], lambert, rtol=2e-3, atol=0.05)
+    assert np.mean(b.linear[obj]) == pytest.approx(np.mean(lambert), rel=1e-3)
+    np.testing.assert_allclose(b.linear[obj], lambert, rtol=1e-4, atol=1e-3)
     assert np.mean(b.linear[obj]) > 20  # a real signal, not two black images
 
 
@@ -156,7 +156,7 @@ def test_lambert_white_patch_head_on_reads_255_gain_u_rho():
     req = {"camera": {"position": [0, 0, 500], "width": 64, "height": 48, "fov_deg": 20},
            "lights": [{"position": [0, 0, D], "intensity": 0.9}]}
     b = mit.render_request(req, supersample=1)
-    assert b.linear[24, 32, 0] == pytest.approx(255 * mit.gain() * 0.9 * 0.6, rel=2e-3)
+    assert b.linear[24, 32, 0] == pytest.approx(255 * mit.gain() * 0.9 * 0.6, rel=1e-3)
 
 
 def test_can_ggx_scene_renders_its_gold_band():
