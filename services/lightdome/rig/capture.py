@@ -43,6 +43,7 @@ class CaptureOptions:
     width: int | None = None  # None: the scene camera's resolution (synthetic: the rig configuration's)
     height: int | None = None
     drop_rate: float = 0.0
+    renderer: str = "raycast"  # the simulated dome's renderer: raycast or mitsuba
     resume: bool = False
     progress: bool = True
     startup_timeout_s: float = 60.0
@@ -145,7 +146,8 @@ def sim_stack(opts: CaptureOptions, data_dir: Path):
                 "sim", "dome", "--scene", opts.scene, "--config", str(cfg_path), "--link", str(link),
                 "--port", "0", "--ready-file", str(ready), "--time-scale", str(opts.time_scale),
                 *(["--width", str(opts.width)] if opts.width else []),
-                *(["--height", str(opts.height)] if opts.height else [])), work / "dome.log", env)
+                *(["--height", str(opts.height)] if opts.height else []),
+                *(["--renderer", opts.renderer] if opts.renderer != "raycast" else [])), work / "dome.log", env)
             _wait(ready.exists, opts.startup_timeout_s, "the simulated dome", procs, work)
             dome_url = json.loads(ready.read_text())["url"]
             _wait(lambda: _healthy(dome_url), opts.startup_timeout_s, "the simulated dome", procs, work)

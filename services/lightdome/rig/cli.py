@@ -56,6 +56,8 @@ def register(app: typer.Typer) -> None:
                                               "with --scene synthetic the rig configuration's camera)"),
         height: int | None = typer.Option(None, "--height", min=8, max=4096,
                                           help="image height (default: the scene camera's / the configuration's)"),
+        renderer: str = typer.Option("raycast", "--renderer", help="the simulated dome's renderer: raycast "
+                                     "(the simulator's ray caster) or mitsuba (Mitsuba 3, its own BSDFs)"),
         drop_rate: float = typer.Option(0.0, "--drop-rate", help="servo emulator: fraction of lost replies"),
         resume: bool = typer.Option(False, "--resume", help="continue an existing store instead of failing"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
@@ -66,7 +68,9 @@ def register(app: typer.Typer) -> None:
 
         opts = CaptureOptions(scene=scene, plan=plan, out=out, time_scale=time_scale, rig_url=rig,
                               token=token or default_token(), config=config, width=width, height=height,
-                              drop_rate=drop_rate, resume=resume, progress=not quiet)
+                              drop_rate=drop_rate, resume=resume, progress=not quiet, renderer=renderer)
+        if renderer not in ("raycast", "mitsuba"):
+            raise typer.BadParameter("choose raycast or mitsuba", param_hint="--renderer")
         try:
             info = run_capture(opts)
         except (ValueError, RuntimeError, TimeoutError, OSError) as exc:
