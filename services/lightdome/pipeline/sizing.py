@@ -9,7 +9,7 @@ that resampling a frame onto the texels keeps the detail up to the image's own r
     pixel_mm   = camera distance / fx                    (one pixel, at the object's centre)
     n_patches  = round(scan surface area · TEXELS_PER_PIXEL² / (S · pixel_mm)²)
 
-For the simulated can (640×480, 20° field of view, 600 mm, 34,300 mm² of surface) that is 1,802 patches
+For the simulated can (640×480, 20° field of view, 600 mm, 34,300 mm² of surface) that is about 1,800 patches
 of 14×14, close to the paper's 1,764.
 """
 

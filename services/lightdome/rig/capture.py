@@ -171,7 +171,8 @@ def sim_stack(opts: CaptureOptions, data_dir: Path):
         shutil.rmtree(work, ignore_errors=True)
 
 
-def follow_session(client: httpx.Client, name: str, progress: bool = True, poll_wait_s: float = 5.0) -> dict:
+def follow_session(client: httpx.Client, name: str, progress: bool = True, poll_wait_s: float = 5.0,
+                   unreachable_s: float = 120.0) -> dict:
     """Follow a session through /v1/status long-polls until it finishes; returns its SessionInfo JSON."""
     bar = None
     task = None
@@ -183,16 +184,29 @@ def follow_session(client: httpx.Client, name: str, progress: bool = True, poll_
         bar.start()
         task = bar.add_task(name, total=None, pose="")
     token = 0
+    last_answer = time.monotonic()
     try:
         while True:
             time.sleep(0.2)  # a progress bar needs no more than 5 updates a second
-            r = client.get("/v1/status", params={"since": token, "wait": poll_wait_s}, timeout=poll_wait_s + 10)
-            r.raise_for_status()
-            st = r.json()
-            token = st["token"]
-            if "session" not in st["changed"]:
+            try:
+                r = client.get("/v1/status", params={"since": token, "wait": poll_wait_s},
+                               timeout=poll_wait_s + 10)
+                r.raise_for_status()
+                st = r.json()
+                token = st["token"]
+                if "session" not in st["changed"]:
+                    last_answer = time.monotonic()
+                    continue
+                info = client.get(f"/v1/sessions/{name}").json()
+            except httpx.TransportError as exc:
+                # a slow or briefly unreachable rig service: the session goes on there, so only
+                # following it is retried (reading status is safe to repeat), up to a deadline
+                if time.monotonic() - last_answer > unreachable_s:
+                    raise RuntimeError(f"the rig service has not answered for {unreachable_s:.0f} s "
+                                       f"({exc!r}); the session may still be running there") from exc
+                time.sleep(1.0)
                 continue
-            info = client.get(f"/v1/sessions/{name}").json()
+            last_answer = time.monotonic()
             p = info["progress"]
             if bar is not None:
                 pose = p.get("pose") or {}
