@@ -306,6 +306,10 @@ def test_compare_scores_a_known_pair_exactly(page, stack):
         buf = io.BytesIO()
         Image.fromarray(arr, "RGBA").save(buf, format="PNG")
         pngs.append(base64.b64encode(buf.getvalue()).decode())
+    # and the render service's own encoder (OpenCV) for the render: the page decodes it to the same bytes
+    from lightdome.render.output import encode
+
+    cv_png = encode(a[..., :3].astype(np.float32) / 255, "png", a[..., 3] == 255)
     page.goto("/#/rig")
     got = page.evaluate("""async ([a, b, pngs]) => {
         const { compare, parseCoverage, coverageWarnings } = await import('/js/pages/render.js');
@@ -316,13 +320,16 @@ def test_compare_scores_a_known_pair_exactly(page, stack):
         const [pa, pb] = await Promise.all(pngs.map((s) => decodePng(bytes(s))));
         const canvas = document.createElement('canvas');
         const fromPng = compare(pa, pb, canvas);
+        const cv = await decodePng(bytes(pngs[2]));
+        const same = cv.hasAlpha && cv.data.every((v, i) => v === pa.data[i]);
         const c = parseCoverage('view=3.0; light=4.0,31.6; pair=5.0,33.0; threshold=25; outside=true');
         const strip = (s) => ({ psnrObject: s.psnrObject, ssimObject: s.ssimObject, psnrFrame: s.psnrFrame,
                                objectPixels: s.objectPixels, box: s.box });
-        return { fromData: strip(fromData), fromPng: strip(fromPng), canvas: [canvas.width, canvas.height],
+        return { fromData: strip(fromData), fromPng: strip(fromPng), canvas: [canvas.width, canvas.height], same,
                  warnings: coverageWarnings(c),
                  inside: coverageWarnings(parseCoverage('view=3; light=4; pair=5; threshold=25; outside=false')) };
-    }""", [a.ravel().tolist(), b.ravel().tolist(), pngs])
+    }""", [a.ravel().tolist(), b.ravel().tolist(), [*pngs, base64.b64encode(cv_png).decode()]])
+    assert got["same"]
     for s in (got["fromData"], got["fromPng"]):
         assert s["objectPixels"] == ref["object_pixels"] == 315
         assert s["psnrObject"] == pytest.approx(ref["psnr_object"], abs=1e-9)
