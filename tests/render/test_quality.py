@@ -68,10 +68,11 @@ def test_random_requests_span_cameras_lamps_and_deformations(can_store):
     """``random_cases``: reproducible, with the dome's and other cameras, 1–3 point and distant lamps up to
     15° beyond the captured λ range, and bend/twist/taper."""
     from lightdome.core.conventions import normalize
+    from lightdome.render.btfdata import load_btf
     from lightdome.render.evaluate import Coverage, random_cases
 
     store, scene = can_store
-    cov = Coverage.of_store(store)
+    cov = Coverage.of(load_btf(store))
     assert cov.lam == (30.0, 60.0) and cov.beta[1] == 60.0  # paper-72
     cases = random_cases(40, 5, scene, cov)
     assert [c.camera for c in cases] == [c.camera for c in random_cases(40, 5, scene, cov)]
@@ -112,7 +113,8 @@ def test_evaluate_command_scores_random_requests(can_store, tmp_path):
     # measured 36.7 / 36.1 dB (undeformed / deformed) over the object at 48²
     assert rep["summary"]["undeformed"]["full"]["psnr_object"] > 35.0
     assert rep["summary"]["deformed"]["full"]["psnr_object"] > 34.5
-    assert all(r["view_gap_deg"] >= 0 and r["lamp_gap_deg"] >= 0 for r in rep["rows"])
+    assert all(0 <= r["view_gap_deg"] <= r["pair_gap_deg"] and r["lamp_gap_deg"] <= r["pair_gap_deg"]
+               for r in rep["rows"])
     assert (images / "cases.csv").read_text().count("\n") == 5 and (images / "case00_def_full_error.png").is_file()
     bad = subprocess.run([sys.executable, "-m", "lightdome", "evaluate", store, "--scene", str(scene_file),
                           "--methods", "best"], capture_output=True, text=True, timeout=120)

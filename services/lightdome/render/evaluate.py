@@ -7,7 +7,7 @@ padded); whole-frame PSNR is kept only as a secondary column.
 
 Two sets of requests:
 
-* ``random_cases(n, seed, coverage)`` (the default, ``--random N --seed S``): each case is a camera a user
+* ``random_cases(n, seed, scene, captured)`` (the default, ``--random N --seed S``): each case is a camera a user
   would choose — the dome's own distance and field of view, or another distance (0.6–1.5×) with another
   field of view, a rolled up vector and an off-centre aim — looking from a direction of the captured view
   range; one to three lamps, point or distant, at an angle from the view up to 15° beyond the captured λ
@@ -36,7 +36,7 @@ from lightdome.core.conventions import lamp_position, normalize, object_rotation
 from lightdome.models.render_request import RenderRequest
 
 from . import output
-from .btfdata import load_btf
+from .btfdata import coverage, load_btf
 from .engine import render
 from .raster import shared_rasterizer
 
@@ -131,8 +131,8 @@ class Case:
 
 @dataclass(frozen=True)
 class Coverage:
-    """What was captured, in the object frame: unit view and lamp directions of every sample, and the
-    ranges of the dome's tilt β and lamp angle λ."""
+    """What was captured, in the object frame: unit view and lamp directions of every sample
+    (:meth:`BTFData.captured_directions`), and the ranges of the dome's tilt β and lamp angle λ."""
 
     views: np.ndarray  # (M, 3)
     lamps: np.ndarray  # (M, 3)
@@ -140,27 +140,20 @@ class Coverage:
     lam: tuple[float, float]
 
     @classmethod
-    def of_store(cls, store_url: str) -> Coverage:
+    def of(cls, data) -> Coverage:
         from lightdome.stores.btf import BTFStore
 
-        g = BTFStore.open(store_url).group
-        cams = np.asarray(g["samples/camera_position"][...], np.float64)
-        lamps = np.asarray(g["samples/lamp_position"][...], np.float64)
-        poses = np.asarray(g["poses/measured"][...], np.float64)
-        return cls(normalize(cams), normalize(lamps), (float(poses[:, 1].min()), float(poses[:, 1].max())),
+        poses = np.asarray(BTFStore.open(data.url).group["poses/measured"][...], np.float64)
+        views, lamps = data.captured_directions()
+        return cls(views, lamps, (float(poses[:, 1].min()), float(poses[:, 1].max())),
                    (float(poses[:, 3].min()), float(poses[:, 3].max())))
 
-    @staticmethod
-    def _gap(dirs: np.ndarray, d: np.ndarray) -> float:
-        return float(np.degrees(np.arccos(np.clip(np.max(dirs @ normalize(np.asarray(d, float))), -1, 1))))
-
     def gaps(self, case: Case) -> dict:
-        """Angle (°) from the case's view and from each of its lamps to the nearest captured direction."""
-        c = case.camera
-        view = np.subtract(c["position"], c["look_at"])
-        lamp_dirs = [li.get("position") or li.get("direction") for li in case.lights]
-        lg = [self._gap(self.lamps, d) for d in lamp_dirs]
-        return {"view_gap_deg": self._gap(self.views, view), "lamp_gap_deg": max(lg), "lamp_gaps_deg": lg}
+        """Angles (°) from the case's view, from each of its lamps, and from each (lamp, view) pair to the
+        nearest captured ones (the render service's X-Lightdome-Coverage, :func:`btfdata.coverage`)."""
+        cov = coverage(self.views, self.lamps, case.request(8, deformed=False), threshold_deg=180.0)
+        return {"view_gap_deg": cov.view, "lamp_gap_deg": max(cov.light), "pair_gap_deg": max(cov.pair),
+                "lamp_gaps_deg": cov.light}
 
 
 def dome_camera(alpha: float, beta: float, distance: float, fov_deg: float) -> dict:
@@ -220,16 +213,16 @@ def random_deformation(rng: np.random.Generator) -> list[dict]:
     return ops
 
 
-def random_cases(n: int, seed: int, scene, coverage: Coverage) -> list[Case]:
+def random_cases(n: int, seed: int, scene, captured: Coverage) -> list[Case]:
     """``n`` random requests (module docstring), reproducible from ``seed``."""
     rng = np.random.default_rng(seed)
-    lam_lo = max(coverage.lam[0] - LAMP_BEYOND_DEG, 0.0)
-    lam_hi = min(coverage.lam[1] + LAMP_BEYOND_DEG, 89.0)
+    lam_lo = max(captured.lam[0] - LAMP_BEYOND_DEG, 0.0)
+    lam_hi = min(captured.lam[1] + LAMP_BEYOND_DEG, 89.0)
     D, fov0 = scene.camera.distance_mm, scene.camera.fov_deg
     cases = []
     for i in range(n):
         alpha = float(rng.uniform(-180, 180))
-        beta = float(rng.uniform(*coverage.beta))
+        beta = float(rng.uniform(*captured.beta))
         view = object_rotation(alpha, beta, 0.0).T @ np.array([0.0, 0.0, 1.0])
         if rng.random() < 1 / 3:  # the dome's own camera at an uncaptured pose
             dist, fov, roll, aim = D, fov0, 0.0, np.zeros(3)
@@ -279,9 +272,9 @@ def evaluate(store: str, scene: str, *, size: int = 384, cases: list[Case] | Non
     sc = load_scene(scene)
     truth_renderer = _truth_renderer(sc, truth)
     data = load_btf(store)
-    coverage = Coverage.of_store(store)
+    captured = Coverage.of(data)
     methods = methods or METHODS
-    cases = list(cases) if cases is not None else random_cases(n_random, seed, sc, coverage)
+    cases = list(cases) if cases is not None else random_cases(n_random, seed, sc, captured)
     outdir = Path(images_dir) if images_dir else None
     if outdir:
         outdir.mkdir(parents=True, exist_ok=True)
@@ -290,7 +283,7 @@ def evaluate(store: str, scene: str, *, size: int = 384, cases: list[Case] | Non
     for deformed in (False, True):
         for i, case in enumerate(cases):
             t = truth_renderer.render_request(case.request(size, deformed=deformed))
-            gaps = coverage.gaps(case)
+            gaps = captured.gaps(case)
             for name, opts in methods.items():
                 res = render(data, case.request(size, deformed=deformed, options=opts), rasterizer)
                 r_u8 = output.to_uint8(res.image)
@@ -316,8 +309,8 @@ def evaluate(store: str, scene: str, *, size: int = 384, cases: list[Case] | Non
     report = {"store": store, "scene": sc.name, "truth": truth, "size": size,
               "cases": [{"name": c.name, "description": c.describe(), "camera": c.camera, "lights": c.lights,
                          "falloff": c.falloff, "deformation": c.deformation} for c in cases],
-              "coverage": {"beta_deg": list(coverage.beta), "lambda_deg": list(coverage.lam),
-                           "samples": int(len(coverage.views))},
+              "coverage": {"beta_deg": list(captured.beta), "lambda_deg": list(captured.lam),
+                           "samples": int(len(captured.views))},
               "summary": summary, "rows": rows}
     if outdir:
         write_table(rows, outdir / "cases.csv")
@@ -330,7 +323,8 @@ def _mean(values) -> float | None:
 
 
 def write_table(rows: list[dict], path: Path) -> None:
-    cols = ["case", "name", "deformed", "method", "lamps", "view_gap_deg", "lamp_gap_deg", "psnr_object",
+    cols = ["case", "name", "deformed", "method", "lamps", "view_gap_deg", "lamp_gap_deg", "pair_gap_deg",
+            "psnr_object",
             "ssim_object", "psnr_frame", "truth_over_render", "object_pixels", "render_ms"]
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
@@ -361,10 +355,10 @@ def format_report(report: dict, per_case: bool = False) -> str:
     if per_case:
         lines.append("")
         lines.append(f"{'case':>4s} {'variant':9s}{'method':9s}{'lamps':>6s}{'view gap':>9s}{'lamp gap':>9s}"
-                     f"{'PSNR obj':>10s}{'SSIM obj':>10s}")
+                     f"{'pair gap':>9s}{'PSNR obj':>10s}{'SSIM obj':>10s}")
         for r in report["rows"]:
             lines.append(f"{r['case']:4d} {'deformed' if r['deformed'] else 'rest':9s}{r['method']:9s}"
-                         f"{r['lamps']:6d}{r['view_gap_deg']:9.1f}{r['lamp_gap_deg']:9.1f}"
+                         f"{r['lamps']:6d}{r['view_gap_deg']:9.1f}{r['lamp_gap_deg']:9.1f}{r['pair_gap_deg']:9.1f}"
                          f"{_fmt(r.get('psnr_object'), '.2f', 10)}{_fmt(r.get('ssim_object'), '.4f', 10)}")
         for i, c in enumerate(report["cases"]):
             lines.append(f"{i:4d} {c['description']}")

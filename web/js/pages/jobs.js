@@ -66,7 +66,7 @@ export function deriveStages(j) {
 export function mount(main) {
   const captureSel = h("select", { id: "job-capture" });
   const objectIn = h("input", { id: "job-object", type: "text", placeholder: "same as the session", pattern: "[A-Za-z0-9][A-Za-z0-9._-]{0,63}" });
-  const paramsIn = h("input", { id: "job-params", type: "text", size: 40, placeholder: '{"n_patches": 256}  (optional)' });
+  const paramsIn = h("input", { id: "job-params", type: "text", size: 40, placeholder: '{"max_rank": 16}  (optional; defaults follow the capture)' });
   const submitBtn = h("button", { type: "button", class: "primary", id: "submit-job", onclick: submit }, "Process");
   const formErr = h("p", { class: "error", role: "alert", id: "job-error" });
   const tbody = h("tbody", { id: "jobs" });
