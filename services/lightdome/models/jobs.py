@@ -24,6 +24,22 @@ class PipelineParams(BaseModel):
     silhouette_threshold: float = Field(25.0, gt=0, le=255,
                                         description="max-channel difference to the plate that counts as object")
     morphology_px: int = Field(3, ge=1, le=15, description="kernel of the open/close clean-up, pixels")
+    carve_tolerance: int = Field(1, ge=0, le=100, description="carving keeps a voxel outside at most this "
+                                                              "many silhouettes (0: inside all of them, the old "
+                                                              "rule; see docs/pipeline.md)")
+    silhouette_method: Literal["noise", "threshold"] = Field(
+        "noise", description="'noise': colour distance to the plate in units of the camera noise measured on "
+                             "the plates, with hysteresis (finds dark parts before a backdrop of their own "
+                             "grey); 'threshold': max-channel difference > silhouette_threshold (the old "
+                             "method; see docs/pipeline.md)")
+    silhouette_low_sigma: float = Field(4.0, gt=0, le=100, description="'noise': a pixel this many σ from "
+                                                                       "the plate is a candidate")
+    silhouette_high_sigma: float = Field(8.0, gt=0, le=200, description="'noise': a candidate region is kept "
+                                                                        "when a pixel in it is this many σ off")
+    silhouette_refine: Literal["alpha", "grabcut", "none"] = Field(
+        "alpha", description="'noise': border refinement: 'alpha' keeps a border pixel when it is at least "
+                             "half object by its colour, 'grabcut' re-labels the border band with OpenCV's "
+                             "GrabCut (slower), 'none'")
     refine_silhouettes: bool = Field(True, description="refine the ICP result so the mesh reprojects onto "
                                                        "the silhouettes")
     min_alignment_iou: float = Field(0.6, ge=0, le=1, description="fail the job below this reprojection IoU")
@@ -57,6 +73,12 @@ class PipelineParams(BaseModel):
                     "'lambert' (kd·n·l, the paper's Phong) and 'coupled' (Ashikhmin–Shirley's coupled "
                     "diffuse, darker towards grazing light and view, as under a glossy coat); "
                     "['lambert'] is the paper's model (see docs/pipeline.md)")
+    fill_unseen: bool = Field(True, description="texels no valid sample observed (under the platform) take "
+                                                "kd and ks from the nearest observed texels with a similar "
+                                                "normal, zero residual; recorded in samples/texel_filled "
+                                                "(false: they stay black; see docs/pipeline.md)")
+    fill_normal_deg: float = Field(30.0, gt=0, le=180, description="fill_unseen: neighbours whose normal is "
+                                                                   "within this angle of the texel's")
     min_texel_fraction: float = Field(0.5, gt=0, le=1,
                                       description="a patch's sample is valid when this fraction of its texels "
                                                   "was observed")

@@ -270,6 +270,125 @@ def _max_channel_absdiff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
+def plate_noise_sigma(plates: np.ndarray) -> np.ndarray:
+    """Per-channel σ (8-bit levels) of the camera noise in images (K, H, W, C): the background plates, or
+    a few frames (mostly backdrop).
+
+    Differences of neighbouring pixels are noise wherever the backdrop is smooth (nearly everywhere); their
+    robust spread, trimmed at 4σ so the platform's, the object's and the backdrop's edges do not count, is
+    √2 σ. Several images are pooled (≥ 0.3 levels: quantisation)."""
+    ds = []
+    for p in np.asarray(plates):
+        p = np.asarray(p, np.float32).reshape(p.shape[0], p.shape[1], -1)
+        ds.append((p[:, 1:] - p[:, :-1]).reshape(-1, p.shape[2]))
+        ds.append((p[1:] - p[:-1]).reshape(-1, p.shape[2]))
+    dd = np.concatenate(ds)
+    s0 = np.maximum(1.4826 * np.median(np.abs(dd), axis=0), 0.5)
+    out = [dd[:, c][np.abs(dd[:, c]) < 4 * s0[c]].std() / math.sqrt(2) for c in range(dd.shape[1])]
+    return np.maximum(np.asarray(out, np.float64), 0.3)
+
+
+def difference_sigma(cap: CaptureStore, n_frames: int = 4) -> np.ndarray:
+    """Per-channel σ of (frame − plate): the plates' noise (:func:`plate_noise_sigma`) and that of a few
+    frames spread over the capture, in quadrature (a plate may be an average, or noise-free)."""
+    ok = cap.backgrounds_written()
+    plates = np.asarray(cap.group["backgrounds"][...])[ok]
+    idx = np.unique(np.linspace(0, cap.n_frames - 1, min(n_frames, cap.n_frames)).round().astype(int))
+    frames = np.stack([cap.image(int(i)) for i in idx])
+    return np.sqrt(plate_noise_sigma(plates) ** 2 + plate_noise_sigma(frames) ** 2)
+
+
+def _noise_distance(image: np.ndarray, ref: np.ndarray, sigma: np.ndarray, ksize: int = 3) -> np.ndarray:
+    """Colour distance of ``image`` to ``ref`` in units of the noise of their difference (``sigma``, per
+    channel): the per-channel difference, Gaussian-smoothed over ksize² (which divides its σ by √Σw²),
+    divided by its σ and summed over channels in quadrature (Mahalanobis with a diagonal noise model): a
+    grey part a few levels off a grey backdrop in every channel counts as much as one far off in a single
+    channel, which the max-channel threshold cannot see."""
+    import cv2
+
+    diff = image.astype(np.float32) - ref.astype(np.float32)
+    g = cv2.getGaussianKernel(ksize, 0)
+    gain = float(np.sqrt(((g @ g.T) ** 2).sum()))
+    if ksize > 1:
+        diff = cv2.GaussianBlur(diff, (ksize, ksize), 0)
+    diff = diff.reshape(diff.shape[0], diff.shape[1], -1) / (np.asarray(sigma, np.float32) * gain)
+    return np.sqrt((diff ** 2).sum(axis=2))
+
+
+def _fill_holes(comp: np.ndarray) -> np.ndarray:
+    """``comp`` (H, W) with every region not connected to the border set (flood from outside)."""
+    import cv2
+
+    h, w = comp.shape
+    flood = np.pad(comp.astype(np.uint8), 1).copy()
+    ffmask = np.zeros((h + 4, w + 4), np.uint8)
+    cv2.floodFill(flood, ffmask, (0, 0), 2)
+    return flood[1:-1, 1:-1] != 2
+
+
+def silhouette_mask_noise(image: np.ndarray, plate: np.ndarray, backdrop: np.ndarray, sigma: np.ndarray, *,
+                          low: float = 4.0, high: float = 8.0, kernel_px: int = 3, refine: str = "alpha",
+                          min_part: float = 0.1) -> np.ndarray:
+    """Background subtraction against a noise model (docs/pipeline.md "silhouettes").
+
+    ``sigma``: per-channel σ of image − plate (:func:`difference_sigma`). A pixel's distance is the smaller of
+    its noise-normalised colour distances to the plate and to the plate's backdrop (the platform's ghost,
+    see :func:`silhouette_mask`). Hysteresis: pixels beyond ``low`` σ form the candidate regions, and a
+    region is kept when it holds a pixel beyond ``high`` σ and is at least ``min_part`` of the largest
+    one; open/close by ``kernel_px``, holes filled. ``refine``: "alpha" moves the border to where the
+    pixel is at least half object (its colour along the line from the backdrop to the object's colour
+    next to it; a sensitive threshold otherwise takes in the edge pixels that are mostly backdrop);
+    "grabcut" re-labels a band around the border with OpenCV's GrabCut initialised from it; "none"."""
+    import cv2
+
+    dp = _noise_distance(image, plate, sigma)
+    db = _noise_distance(image, backdrop, sigma)
+    dm = np.minimum(dp, db)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kernel_px, kernel_px))
+    m = (dm > low).astype(np.uint8)
+    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+    m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    if n <= 1:
+        return np.zeros(m.shape, bool)
+    strong = np.bincount(labels[dm > high], minlength=n)
+    area = stats[:, cv2.CC_STAT_AREA].astype(np.int64)
+    area[0] = strong[0] = 0
+    keep = (strong > 0) & (area >= min_part * area.max())
+    if not keep.any():
+        return np.zeros(m.shape, bool)
+    mask = _fill_holes(keep[labels])
+    if refine == "alpha":
+        ref = np.where((dp <= db)[..., None], plate, backdrop).astype(np.float32)
+        img = image.astype(np.float32)
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(np.float32)
+        cnt = cv2.boxFilter(inner, -1, (7, 7), normalize=False)
+        fg = cv2.boxFilter(img * inner[..., None], -1, (7, 7), normalize=False) / np.maximum(cnt, 1)[..., None]
+        fb = fg - ref
+        contrast = (fb ** 2).sum(axis=2)
+        alpha = ((img - ref) * fb).sum(axis=2) / np.maximum(contrast, 1e-6)
+        # only where the object's colour stands clear of the backdrop is the fraction meaningful
+        clear = contrast > (6.0 * float(np.mean(sigma))) ** 2
+        mask &= ~((inner == 0) & (cnt > 0) & clear & (alpha < 0.5))
+    elif refine == "grabcut":
+        sure = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        sure &= dm > high
+        near = cv2.dilate(mask.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
+        gc = np.full(mask.shape, cv2.GC_PR_BGD, np.uint8)
+        gc[mask] = cv2.GC_PR_FGD
+        gc[sure] = cv2.GC_FGD
+        gc[~near] = cv2.GC_BGD
+        if (gc == cv2.GC_FGD).any() and (gc == cv2.GC_BGD).any():
+            bgm, fgm = np.zeros((1, 65)), np.zeros((1, 65))
+            cv2.grabCut(np.ascontiguousarray(image[..., :3], np.uint8), gc, None, bgm, fgm, 3,
+                        cv2.GC_INIT_WITH_MASK)
+            g = ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)).astype(np.uint8)
+            n, labels, stats, _ = cv2.connectedComponentsWithStats(g, connectivity=8)
+            if n > 1:
+                mask = _fill_holes(labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA])))
+    return mask
+
+
 def backdrop_of(plate: np.ndarray, threshold: float) -> np.ndarray:
     """The plate with thin foreground (the platform at rest) replaced by the surrounding backdrop."""
     import cv2
@@ -282,14 +401,31 @@ def backdrop_of(plate: np.ndarray, threshold: float) -> np.ndarray:
     return out
 
 
-def _plate(cap: CaptureStore, lam: float, threshold: float) -> tuple[np.ndarray, np.ndarray]:
-    """The plate for lamp angle ``lam`` and its backdrop (:func:`backdrop_of`), read and computed once
-    per capture object."""
+def backdrop_of_noise(plate: np.ndarray, sigma: np.ndarray, low: float) -> np.ndarray:
+    """:func:`backdrop_of` with the noise model: the platform at rest is where the plate is more than
+    ``low`` σ from its median-filtered self (a black platform before a dark backdrop is within any fixed
+    threshold of it), widened by a pixel for its blended edges."""
+    import cv2
+
+    k = max(5, (plate.shape[0] // 8) | 1)
+    smooth = cv2.medianBlur(plate, min(k, 255))
+    odd = (_noise_distance(plate, smooth, sigma) > low).astype(np.uint8)
+    odd = cv2.dilate(odd, np.ones((3, 3), np.uint8)) > 0
+    out = plate.copy()
+    out[odd] = smooth[odd]
+    return out
+
+
+def _plate(cap: CaptureStore, lam: float, threshold: float, sigma: np.ndarray | None = None,
+           low: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """The plate for lamp angle ``lam`` and its backdrop (:func:`backdrop_of`, or with the noise model
+    ``sigma`` :func:`backdrop_of_noise`), read and computed once per capture object."""
     cache = cap.__dict__.setdefault("_plate_cache", {})
-    key = (float(lam), float(threshold))
+    key = (float(lam), float(threshold)) if sigma is None else (float(lam), tuple(np.round(sigma, 6)), low)
     if key not in cache:
         plate = cap.background_for(lam)
-        cache[key] = (plate, backdrop_of(plate, threshold))
+        cache[key] = (plate, backdrop_of(plate, threshold) if sigma is None else
+                      backdrop_of_noise(plate, sigma, low))
     return cache[key]
 
 
@@ -338,16 +474,30 @@ def silhouettes(spec: dict, progress: Progress = _noop) -> dict:
     N = cap.n_frames
     cam = camera_of(cap)
     masks = np.zeros((N, cam.height, cam.width), bool)
+    method = params.get("silhouette_method", "threshold")
+    figures: dict = {"method": method}
+    if method == "noise":
+        sigma = difference_sigma(cap)
+        figures["noise_sigma"] = [round(float(x), 3) for x in sigma]
     for i, image in enumerate(_frames(cap)):
-        plate, backdrop = _plate(cap, poses[i, 3], params["silhouette_threshold"])
-        masks[i] = silhouette_mask(image, plate, params["silhouette_threshold"], params["morphology_px"], backdrop)
+        if method == "noise":
+            low = params.get("silhouette_low_sigma", 4.0)
+            plate, backdrop = _plate(cap, poses[i, 3], params["silhouette_threshold"], sigma, low)
+            masks[i] = silhouette_mask_noise(
+                image, plate, backdrop, sigma, low=low,
+                high=params.get("silhouette_high_sigma", 8.0), kernel_px=params["morphology_px"],
+                refine=params.get("silhouette_refine", "alpha"))
+        else:
+            plate, backdrop = _plate(cap, poses[i, 3], params["silhouette_threshold"])
+            masks[i] = silhouette_mask(image, plate, params["silhouette_threshold"], params["morphology_px"],
+                                       backdrop)
         if i % 8 == 7:
             progress("silhouettes", (i + 1) / N, f"frame {i + 1}/{N}")
     store.write_array("silhouettes/masks", masks, chunks=(1, cam.height, cam.width))
     empty = int((masks.reshape(N, -1).sum(1) == 0).sum())
     if empty == N:
         raise JobInputError("no silhouette found in any frame: the object is not in the images")
-    figures = {"empty_frames": empty, "mean_area_px": float(masks.reshape(N, -1).sum(1).mean())}
+    figures.update({"empty_frames": empty, "mean_area_px": float(masks.reshape(N, -1).sum(1).mean())})
     # score against the truth on a few frames spread over the capture (rendering truth is not free)
     frames = np.unique(np.linspace(0, N - 1, min(N, params.get("truth_frames", 6))).round().astype(int))
     truth = true_masks_for(spec["capture"], cap, frames)
@@ -361,12 +511,15 @@ def silhouettes(spec: dict, progress: Progress = _noop) -> dict:
 
 
 # ---- 2. carving ---------------------------------------------------------------------------------------
-def carve_volume(masks: np.ndarray, poses: np.ndarray, cam: PinholeCamera, res: int, half: float):
-    """Occupancy (res,res,res) of voxel centres on [-half, half]³ (object frame) inside every mask."""
+def carve_volume(masks: np.ndarray, poses: np.ndarray, cam: PinholeCamera, res: int, half: float,
+                 tolerance: int = 0):
+    """Occupancy (res,res,res) of voxel centres on [-half, half]³ (object frame) inside every mask, or
+    outside at most ``tolerance`` of them (a part missed by a few silhouettes survives)."""
     g = (np.arange(res) + 0.5) / res * 2 * half - half
     X, Y, Z = np.meshgrid(g, g, g, indexing="ij")
     pts = np.stack([X, Y, Z], -1).reshape(-1, 3)
     occ = np.ones(len(pts), bool)
+    misses = np.zeros(len(pts), np.int32)
     H, W = cam.height, cam.width
     for i in range(len(masks)):
         R = object_rotation(*poses[i, :3])
@@ -377,7 +530,8 @@ def carve_volume(masks: np.ndarray, poses: np.ndarray, cam: PinholeCamera, res: 
         inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (z > 0)
         keep = np.zeros(len(idx), bool)
         keep[inside] = masks[i][v[inside], u[inside]]
-        occ[idx[~keep]] = False
+        misses[idx[~keep]] += 1
+        occ[idx[~keep]] = misses[idx[~keep]] <= tolerance
     return occ.reshape(res, res, res), g
 
 
@@ -398,7 +552,7 @@ def carve(spec: dict, progress: Progress = _noop) -> dict:
     dist = float(np.linalg.norm(cam.position))
     half = 0.5 * min(cam.height / cam.fy, cam.width / cam.fx) * dist  # what the camera sees at the origin
     res = params["voxel_resolution"]
-    occ, g = carve_volume(masks, cap.measured_poses(), cam, res, half)
+    occ, g = carve_volume(masks, cap.measured_poses(), cam, res, half, params.get("carve_tolerance", 0))
     if occ.sum() < 8:
         raise JobInputError("voxel carving left an empty hull: the silhouettes do not agree with the poses")
     step = g[1] - g[0]
@@ -920,6 +1074,9 @@ def make_patches(spec: dict, progress: Progress = _noop) -> dict:
     K = min(params["max_rank"], M)
     store.init_arrays(n_patches=P, patch_size=S, n_samples=M, block_size=B, max_rank=K)
     g = store.group
+    # valid samples that observed each texel (written by the blocks; 0: never seen, the fill stage's input)
+    g.create_array("samples/texel_observations", shape=(P, S, S), chunks=(B, S, S), dtype="int16",
+                   fill_value=0, overwrite=True)
     g["patches/texel_face"][...] = face_ids.reshape(P, S, S)
     g["patches/texel_bary"][...] = bary.reshape(P, S, S, 3).astype(np.float32)
     g["patches/texel_position"][...] = pos.reshape(P, S, S, 3).astype(np.float32)
@@ -1106,6 +1263,8 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
         "samples/dirs": dirs, "samples/valid": valid, "samples/filled": np.zeros((Pb, M), bool),
         "samples/texels_seen": W.sum(2).astype(np.int16), "samples/excluded": excl.astype(np.int32),
     }
+    if "samples/texel_observations" in store.group:
+        out["samples/texel_observations"] = (W & valid[..., None]).sum(1).reshape(Pb, S, S).astype(np.int16)
     q = {name: np.zeros(Pb, np.float64) for name in
          ("rank_no_clamp", "rank_pca_only", "rms_error", "rel_error", "phong_rms", "n_clamped",
           "n_valid_samples")}
@@ -1172,9 +1331,76 @@ def fill(spec: dict, progress: Progress = _noop) -> dict:
     g["pca/coeffs"][...] = new.astype(np.float32)
     g["samples/filled"][...] = filled
     never = int((~valid & ~filled).sum())
+    figures = {"filled_samples": int(filled.sum()), "unfilled_invalid_samples": never,
+               "valid_fraction": float(valid.mean())}
+    if spec["params"].get("fill_unseen", True) and "samples/texel_observations" in g:
+        figures.update(fill_unseen_texels(store, spec["params"].get("fill_normal_deg", 30.0)))
     progress("fill", 1.0, f"{int(filled.sum())} samples filled")
-    return record(store, "fill", t0, {"filled_samples": int(filled.sum()), "unfilled_invalid_samples": never,
-                                      "valid_fraction": float(valid.mean())})
+    return record(store, "fill", t0, figures)
+
+
+FILL_NEIGHBOURS = 16  # observed texels a never-seen texel takes its appearance from (nearest, similar normal)
+
+
+def fill_unseen_texels(store: BTFStore, normal_deg: float = 30.0) -> dict:
+    """Appearance for the texels no valid sample observed (``samples/texel_observations`` = 0; e.g. the
+    bottom cap's centre, which the platform hides in every frame): kd and ks are the inverse-square-distance
+    weighted mean of the nearest observed texels on the mesh whose normal is within ``normal_deg`` of the
+    texel's (the nearest observed texels at all if none is), so a hole takes the look of the surface around
+    it and not of a wall beyond an edge; the residual stays zero. A patch without any observed texel also
+    takes the exponent, diffuse model and lobe of the patch nearest its centre. Idempotent (observation
+    counts decide, not the values). Writes ``samples/texel_filled`` (P, S, S) bool and returns figures."""
+    from scipy.spatial import cKDTree
+
+    g = store.group
+    lay = store.patch_layout
+    ok = np.asarray(lay["texel_face"]) >= 0
+    obs = np.asarray(g["samples/texel_observations"][...]) > 0
+    seen, unseen = ok & obs, ok & ~obs
+    P, S = ok.shape[:2]
+    figures = {"unseen_fraction": float(unseen.sum() / max(ok.sum(), 1))}
+    if not unseen.any() or not seen.any():  # nothing to fill, or nothing to fill from
+        store.write_array("samples/texel_filled", np.zeros((P, S, S), bool), chunks=(store.block_size, S, S))
+        return {**figures, "filled_texels": 0, "filled_patches": 0}
+    pos = np.asarray(lay["texel_position"], np.float64)
+    nrm = np.asarray(lay["texel_normal"], np.float64)
+    kd = np.asarray(g["phong/kd"][...], np.float32)
+    ks = np.asarray(g["phong/ks"][...], np.float32)
+    si = np.flatnonzero(seen.reshape(-1))
+    ui = np.flatnonzero(unseen.reshape(-1))
+    pos_f, nrm_f = pos.reshape(-1, 3), nrm.reshape(-1, 3)
+    k = min(FILL_NEIGHBOURS * 4, si.size)
+    dist, nb = cKDTree(pos_f[si]).query(pos_f[ui], k=k)
+    dist, nb = dist.reshape(len(ui), k), nb.reshape(len(ui), k)
+    cos = np.einsum("uj,ukj->uk", nrm_f[ui], nrm_f[si[nb]])
+    similar = cos >= math.cos(math.radians(normal_deg))
+    similar[~similar.any(1)] = True  # no observed texel faces the same way nearby: take the nearest
+    # the FILL_NEIGHBOURS nearest similar ones (query order is by distance)
+    similar &= np.cumsum(similar, axis=1) <= FILL_NEIGHBOURS
+    w = np.where(similar, 1.0 / np.maximum(dist, 1e-3) ** 2, 0.0)
+    w /= w.sum(1, keepdims=True)
+    for arr, name in ((kd, "phong/kd"), (ks, "phong/ks")):
+        flat = arr.reshape(-1, arr.shape[-1])
+        flat[ui] = np.einsum("uk,ukc->uc", w, flat[si[nb]]).astype(np.float32)
+        g[name][...] = flat.reshape(arr.shape)
+    # patches with no observed texel: patch-wide parameters of the patch that owns most of the weight at the
+    # texel nearest their centre
+    blind = ~seen.reshape(P, -1).any(1) & ok.reshape(P, -1).any(1)
+    if blind.any():
+        owner = si[nb] // (S * S)
+        centre = np.asarray(lay["centre"], np.float64)
+        row_of = {int(t): r for r, t in enumerate(ui)}
+        for name in ("phong/p", "phong/diffuse", "phong/lobe"):
+            a = np.asarray(g[name][...])
+            for p in np.flatnonzero(blind):
+                cand = np.flatnonzero(ok[p].reshape(-1))
+                t = cand[np.argmin(np.linalg.norm(pos[p].reshape(-1, 3)[cand] - centre[p], axis=1))]
+                r = row_of[p * S * S + int(t)]
+                votes = np.bincount(owner[r], weights=w[r], minlength=P)
+                a[p] = a[int(np.argmax(votes))]
+            g[name][...] = a
+    store.write_array("samples/texel_filled", unseen, chunks=(store.block_size, S, S))
+    return {**figures, "filled_texels": int(unseen.sum()), "filled_patches": int(blind.sum())}
 
 
 # ---- 8. finalise ---------------------------------------------------------------------------------------
@@ -1235,7 +1461,8 @@ def quality_report(store: BTFStore) -> dict:
         "silhouette_iou": st.get("silhouettes", {}).get("silhouette_iou"),
         "hull_iou": al.get("hull_iou"),
         "fill": {k: st.get("fill", {}).get(k) for k in ("filled_samples", "unfilled_invalid_samples",
-                                                         "valid_fraction")},
+                                                         "valid_fraction", "filled_texels", "filled_patches",
+                                                         "unseen_fraction")},
         "timings_s": timings,
     }
 
