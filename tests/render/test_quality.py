@@ -66,7 +66,7 @@ def store_radiometry(store: str) -> str:
 
 def test_random_requests_span_cameras_lamps_and_deformations(can_store):
     """``random_cases``: reproducible, with the dome's and other cameras, 1–3 point and distant lamps up to
-    15° beyond the captured λ range, and bend/twist/taper."""
+    15° beyond paper-72's λ range, and bend/twist/taper; the store's captured ranges are read too."""
     from lightdome.core.conventions import normalize
     from lightdome.render.btfdata import load_btf
     from lightdome.render.evaluate import Coverage, random_cases
@@ -74,9 +74,9 @@ def test_random_requests_span_cameras_lamps_and_deformations(can_store):
     store, scene = can_store
     cov = Coverage.of(load_btf(store))
     assert cov.lam == (30.0, 60.0) and cov.beta[1] == 60.0  # paper-72
-    cases = random_cases(40, 5, scene, cov)
-    assert [c.camera for c in cases] == [c.camera for c in random_cases(40, 5, scene, cov)]
-    assert [c.camera for c in cases] != [c.camera for c in random_cases(40, 6, scene, cov)]
+    cases = random_cases(40, 5, scene)
+    assert [c.camera for c in cases] == [c.camera for c in random_cases(40, 5, scene)]
+    assert [c.camera for c in cases] != [c.camera for c in random_cases(40, 6, scene)]
     distances, lamps, kinds, ops = [], [], set(), set()
     for c in cases:
         view = normalize(np.subtract(c.camera["position"], c.camera["look_at"]))
@@ -86,7 +86,7 @@ def test_random_requests_span_cameras_lamps_and_deformations(can_store):
         for li in c.lights:
             kinds.add("point" if "position" in li else "distant")
             angle = np.degrees(np.arccos(np.dot(view, normalize(np.asarray(li.get("position") or li["direction"])))))
-            assert 15.0 - 1e-6 <= angle <= 75.0 + 1e-6  # captured λ 30–60°, 15° beyond either end
+            assert 15.0 - 1e-6 <= angle <= 75.0 + 1e-6  # paper-72's λ 30–60°, 15° beyond either end
         ops.update(o["op"] for o in c.deformation)
         c.request(64, deformed=True)  # a valid RenderRequest
     assert kinds == {"point", "distant"} and set(lamps) == {1, 2, 3} and ops == {"bend", "twist", "taper"}

@@ -7,12 +7,12 @@ padded); whole-frame PSNR is kept only as a secondary column.
 
 Two sets of requests:
 
-* ``random_cases(n, seed, scene, captured)`` (the default, ``--random N --seed S``): each case is a camera a user
+* ``random_cases(n, seed, scene)`` (the default, ``--random N --seed S``): each case is a camera a user
   would choose — the dome's own distance and field of view, or another distance (0.6–1.5×) with another
-  field of view, a rolled up vector and an off-centre aim — looking from a direction of the captured view
-  range; one to three lamps, point or distant, at an angle from the view up to 15° beyond the captured λ
-  range in any azimuth about it; and a random deformation of bend, twist and taper. Each case is rendered
-  undeformed and deformed.
+  field of view, a rolled up vector and an off-centre aim — looking from a tilt of 0–60° at any turn; one
+  to three lamps, point or distant, at 15–75° from the view (paper-72's λ = 30–60° and 15° beyond either
+  way) in any azimuth about it; and a random deformation of bend, twist and taper. Each case is rendered
+  undeformed and deformed. The ranges are fixed, so every store of a scene meets the same requests.
 * ``fixed_cases()`` (``--fixed``): six virtual dome poses between paper-72's, one point lamp, the
   deformation bend 60° + twist 90°.
 
@@ -46,7 +46,12 @@ DEFORMATION = [{"op": "bend", "angle_deg": 60.0, "axis": [1.0, 0.0, 0.0]},
 HELD_OUT = [(0.0, 15.0, 45.0), (90.0, 45.0, 40.0), (180.0, 20.0, 50.0), (-90.0, 10.0, 35.0),
             (45.0, 40.0, 45.0), (-135.0, 25.0, 55.0)]
 METHODS = {"full": {}, "phong": {"model_only": True}, "nearest": {"interpolation": "nearest"}}
-LAMP_BEYOND_DEG = 15.0  # random lamps reach this far beyond the captured λ range
+# ranges of the random requests: the dome's tilts, and lamp angles from the view 15° beyond paper-72's
+# λ = 30–60° either way. Fixed, not taken from the store, so that every store of a scene (sparse or dense
+# plan, other parameters) is scored on the same requests; each case's coverage gap says how far it lies
+# from what that store captured.
+RANDOM_BETA_DEG = (0.0, 60.0)
+RANDOM_LAMBDA_DEG = (15.0, 75.0)
 SSIM_PAD_PX = 4  # the SSIM box is the objects' bounding box grown by this much (and at least 7×7)
 METRICS = ("psnr_object", "ssim_object", "psnr_frame", "truth_over_render", "render_ms")
 
@@ -213,16 +218,17 @@ def random_deformation(rng: np.random.Generator) -> list[dict]:
     return ops
 
 
-def random_cases(n: int, seed: int, scene, captured: Coverage) -> list[Case]:
-    """``n`` random requests (module docstring), reproducible from ``seed``."""
+def random_cases(n: int, seed: int, scene, beta_deg: tuple[float, float] = RANDOM_BETA_DEG,
+                 lambda_deg: tuple[float, float] = RANDOM_LAMBDA_DEG) -> list[Case]:
+    """``n`` random requests (module docstring), reproducible from ``seed`` (and the scene's camera and
+    lamp distances)."""
     rng = np.random.default_rng(seed)
-    lam_lo = max(captured.lam[0] - LAMP_BEYOND_DEG, 0.0)
-    lam_hi = min(captured.lam[1] + LAMP_BEYOND_DEG, 89.0)
+    lam_lo, lam_hi = lambda_deg
     D, fov0 = scene.camera.distance_mm, scene.camera.fov_deg
     cases = []
     for i in range(n):
         alpha = float(rng.uniform(-180, 180))
-        beta = float(rng.uniform(*captured.beta))
+        beta = float(rng.uniform(*beta_deg))
         view = object_rotation(alpha, beta, 0.0).T @ np.array([0.0, 0.0, 1.0])
         if rng.random() < 1 / 3:  # the dome's own camera at an uncaptured pose
             dist, fov, roll, aim = D, fov0, 0.0, np.zeros(3)
@@ -274,7 +280,7 @@ def evaluate(store: str, scene: str, *, size: int = 384, cases: list[Case] | Non
     data = load_btf(store)
     captured = Coverage.of(data)
     methods = methods or METHODS
-    cases = list(cases) if cases is not None else random_cases(n_random, seed, sc, captured)
+    cases = list(cases) if cases is not None else random_cases(n_random, seed, sc)
     outdir = Path(images_dir) if images_dir else None
     if outdir:
         outdir.mkdir(parents=True, exist_ok=True)
