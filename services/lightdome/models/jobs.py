@@ -18,7 +18,7 @@ class PipelineParams(BaseModel):
     n_patches: int | None = Field(
         None, ge=1, le=20000, description="number of patches the mesh is cut into; null (the default): "
         "chosen from the capture so that texels are √2 finer than the camera's pixels on the object "
-        "(1,802 for the simulated can at 640×480; see docs/pipeline.md)")
+        "(about 1,800 for the simulated can at 640×480; see docs/pipeline.md)")
     block_size: int = Field(32, ge=1, le=4096, description="patches per chord task (= store chunk along P)")
     voxel_resolution: int = Field(64, ge=16, le=256, description="voxels per side of the carving volume")
     silhouette_threshold: float = Field(25.0, gt=0, le=255,
