@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from lightdome.models.plan import CapturePlan, PlanEstimate
+from lightdome.models.rig_config import RigConfig
 
 # Same rule as lightdome.common.security.NAME_PATTERN (models may not import common): names become paths.
 SESSION_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
@@ -120,3 +121,48 @@ class Event(BaseModel):
     type: Literal["progress", "state", "servos", "fault", "estop"]
     token: int
     data: dict
+
+
+# ---- rig service answers (docs/rig.md, HTTP API) ------------------------------------------------------------
+
+
+class RigHealth(BaseModel):
+    """GET /healthz of the rig service."""
+
+    ok: bool = Field(..., description="the controller has started (bus, camera and scanner open)")
+    service: Literal["rig"] = "rig"
+    estop: bool
+    fault: str | None = Field(None, description="the latest servo fault, until a reboot clears it")
+
+
+class RigInfo(BaseModel):
+    """GET /v1/rig."""
+
+    config: RigConfig
+    estop: bool
+    fault: str | None = None
+    active_session: str | None = Field(None, description="name of the session running now, if any")
+
+
+class MeasuredPose(BaseModel):
+    """POST /v1/jog and /v1/home: the pose the driver read back at the end of the move."""
+
+    measured: dict[AxisName, float] = Field(..., description="degrees per axis")
+
+
+class EstopState(BaseModel):
+    """POST /v1/estop."""
+
+    estop: Literal[True] = True
+
+
+class TorqueState(BaseModel):
+    """POST /v1/torque."""
+
+    torque: bool
+
+
+class RebootResult(BaseModel):
+    """POST /v1/reboot."""
+
+    rebooted: list[AxisName]

@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-from pathlib import Path
 
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
@@ -20,17 +19,24 @@ from lightdome.common.security import BodySizeLimit, token_dependency
 from lightdome.common.settings import ServiceSettings
 from lightdome.hardware.errors import BusError, MoveTimeout, SoftLimitError
 from lightdome.hardware.protocols import HardwareError
+from lightdome.models.api import error_responses
 from lightdome.models.plan import BUILTIN_PLANS, CapturePlan, PlanEstimate, builtin_plan, estimate_plan
 from lightdome.models.rig_config import RigConfig
 from lightdome.models.session import (
+    EstopState,
     JogRequest,
+    MeasuredPose,
     PlanRequest,
     RebootRequest,
+    RebootResult,
+    RigHealth,
+    RigInfo,
     ServoInfo,
     SessionInfo,
     StartSession,
     StatusResponse,
     TorqueRequest,
+    TorqueState,
 )
 from lightdome.rig.controller import Conflict, NotFound, RigController
 
@@ -89,66 +95,77 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
     app.add_exception_handler(HardwareError, _err(409))  # servo fault, emergency stop in effect
 
     # ---- basics ------------------------------------------------------------------------------------------
-    @app.get("/healthz", tags=["meta"])
-    def healthz() -> dict:
+    @app.get("/healthz", tags=["meta"], response_model=RigHealth)
+    def healthz() -> RigHealth:
         c = holder.get("ctl")
-        return {"ok": c is not None, "service": "rig", "estop": bool(c and c.driver.estopped),
-                "fault": c.fault if c else None}
+        return RigHealth(ok=c is not None, estop=bool(c and c.driver.estopped), fault=c.fault if c else None)
 
-    @app.get("/v1/rig", tags=["rig"])
-    def rig_info() -> dict:
+    @app.get("/v1/rig", tags=["rig"], response_model=RigInfo)
+    def rig_info() -> RigInfo:
         """The rig configuration (axes, soft limits, home, camera), and whether an emergency stop is on."""
         c = ctl()
-        return {"config": c.config.model_dump(mode="json"), "estop": c.driver.estopped, "fault": c.fault,
-                "active_session": c.active.name if c.active else None}
+        return RigInfo(config=c.config, estop=c.driver.estopped, fault=c.fault,
+                       active_session=c.active.name if c.active else None)
 
     # ---- servos --------------------------------------------------------------------------------------------
-    @app.get("/v1/servos", tags=["servos"])
+    @app.get("/v1/servos", tags=["servos"], response_model=list[ServoInfo],
+             responses=error_responses(409, 503, e409="a servo fault or emergency stop"))
     def servos() -> list[ServoInfo]:
         """Every servo: present/goal position, moving, torque, temperature, voltage, hardware errors."""
         return ctl().servos(fresh=ctl().active is None)
 
-    @app.post("/v1/jog", tags=["servos"], dependencies=[auth])
-    def jog(req: JogRequest) -> dict:
+    move_errors = error_responses(401, 409, 422, 503, 504,
+                                  e409="a session is active, a servo fault, emergency stop or torque off",
+                                  e422="past a soft limit, or a malformed body", e504="the move timed out")
+
+    @app.post("/v1/jog", tags=["servos"], dependencies=[auth], response_model=MeasuredPose,
+              responses=move_errors)
+    def jog(req: JogRequest) -> MeasuredPose:
         """Move some axes (degrees, absolute or relative). 422 past a soft limit, 409 during a session."""
-        return {"measured": ctl().jog(req.pose, relative=req.relative)}
+        return MeasuredPose(measured=ctl().jog(req.pose, relative=req.relative))
 
-    @app.post("/v1/home", tags=["servos"], dependencies=[auth])
-    def home() -> dict:
+    @app.post("/v1/home", tags=["servos"], dependencies=[auth], response_model=MeasuredPose,
+              responses=move_errors)
+    def home() -> MeasuredPose:
         """Move to the configured home pose (clears an emergency stop first)."""
-        return {"measured": ctl().home()}
+        return MeasuredPose(measured=ctl().home())
 
-    @app.post("/v1/estop", tags=["servos"], dependencies=[auth])
-    def estop() -> dict:
+    @app.post("/v1/estop", tags=["servos"], dependencies=[auth], response_model=EstopState,
+              responses=error_responses(401, 503))
+    def estop() -> EstopState:
         """Emergency stop: torque off on every servo now; a running session fails."""
         ctl().emergency_stop()
-        return {"estop": True}
+        return EstopState()
 
-    @app.post("/v1/torque", tags=["servos"], dependencies=[auth])
-    def torque(req: TorqueRequest) -> dict:
+    @app.post("/v1/torque", tags=["servos"], dependencies=[auth], response_model=TorqueState,
+              responses=error_responses(401, 409, 422, 503))
+    def torque(req: TorqueRequest) -> TorqueState:
         """Torque on (clears an emergency stop) or off on every servo."""
         ctl().set_torque(req.on)
-        return {"torque": req.on}
+        return TorqueState(torque=req.on)
 
-    @app.post("/v1/reboot", tags=["servos"], dependencies=[auth])
-    def reboot(req: RebootRequest | None = None) -> dict:
+    @app.post("/v1/reboot", tags=["servos"], dependencies=[auth], response_model=RebootResult,
+              responses=error_responses(401, 409, 422, 503))
+    def reboot(req: RebootRequest | None = None) -> RebootResult:
         """Reboot servos (default: those with a hardware error), restore profiles and torque."""
-        return {"rebooted": ctl().reboot(req.axes if req else None)}
+        return RebootResult(rebooted=ctl().reboot(req.axes if req else None))
 
     # ---- plans ---------------------------------------------------------------------------------------------
-    @app.get("/v1/plans", tags=["plans"])
+    @app.get("/v1/plans", tags=["plans"], response_model=dict[str, str])
     def plans() -> dict[str, str]:
         """Built-in plans: name -> description."""
         return {n: p.get("description", "") for n, p in BUILTIN_PLANS.items()}
 
-    @app.get("/v1/plans/{name}", tags=["plans"])
+    @app.get("/v1/plans/{name}", tags=["plans"], response_model=CapturePlan,
+             responses=error_responses(404, e404="no built-in plan of that name"))
     def plan(name: str) -> CapturePlan:
         try:
             return builtin_plan(name)
         except KeyError as exc:
             raise NotFound(str(exc.args[0])) from exc
 
-    @app.post("/v1/plans/estimate", tags=["plans"])
+    @app.post("/v1/plans/estimate", tags=["plans"], response_model=PlanEstimate,
+              responses=error_responses(404, 422, e404="no built-in plan of that name"))
     def estimate(req: PlanRequest) -> PlanEstimate:
         """Frame count and modelled duration of a plan (built-in name or inline) on this rig."""
         c = ctl()
@@ -156,58 +173,67 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
         return estimate_plan(p, c.config)
 
     # ---- sessions ------------------------------------------------------------------------------------------
-    @app.post("/v1/sessions", tags=["sessions"], status_code=201, dependencies=[auth])
+    session_action_errors = error_responses(401, 404, 409, 422, e404="no such session",
+                                            e409="the session's state does not allow it")
+    png_errors = error_responses(404, 422, e404="no such session, or that image is not written yet")
+    @app.post("/v1/sessions", tags=["sessions"], status_code=201, dependencies=[auth], response_model=SessionInfo,
+              responses=error_responses(401, 404, 409, 422, e404="no built-in plan of that name",
+                                        e409="a session is active, or the name exists"))
     def start_session(req: StartSession) -> SessionInfo:
         """Start a capture session (409 if one is active or the name exists)."""
         return ctl().start_session(req.name, req.plan, req.exposure_ms)
 
-    @app.get("/v1/sessions", tags=["sessions"])
+    @app.get("/v1/sessions", tags=["sessions"], response_model=list[SessionInfo])
     def list_sessions() -> list[SessionInfo]:
         return ctl().list_sessions()
 
-    @app.get("/v1/sessions/{name}", tags=["sessions"])
+    @app.get("/v1/sessions/{name}", tags=["sessions"], response_model=SessionInfo,
+             responses=error_responses(404, 422, e404="no such session"))
     def get_session(name: str = _name()) -> SessionInfo:
         return ctl().session_info(name)
 
-    @app.post("/v1/sessions/{name}/pause", tags=["sessions"], dependencies=[auth])
+    @app.post("/v1/sessions/{name}/pause", tags=["sessions"], dependencies=[auth], response_model=SessionInfo,
+              responses=session_action_errors)
     def pause(name: str = _name()) -> SessionInfo:
         """Pause after the current frame."""
         return ctl().pause(name)
 
-    @app.post("/v1/sessions/{name}/resume", tags=["sessions"], dependencies=[auth])
+    @app.post("/v1/sessions/{name}/resume", tags=["sessions"], dependencies=[auth], response_model=SessionInfo,
+              responses=session_action_errors)
     def resume(name: str = _name()) -> SessionInfo:
         """Resume a paused session, or continue a failed/aborted/interrupted one from its store."""
         return ctl().resume_session(name)
 
-    @app.post("/v1/sessions/{name}/abort", tags=["sessions"], dependencies=[auth])
+    @app.post("/v1/sessions/{name}/abort", tags=["sessions"], dependencies=[auth], response_model=SessionInfo,
+              responses=session_action_errors)
     def abort(name: str = _name()) -> SessionInfo:
         """Abort after the current frame; written frames stay."""
         return ctl().abort(name)
 
     @app.get("/v1/sessions/{name}/thumbnail", tags=["sessions"], response_class=Response,
-             responses={200: {"content": {"image/png": {}}}})
+             responses={200: {"content": {"image/png": {}}}, **png_errors})
     def latest_thumbnail(name: str = _name()) -> Response:
         """Latest frame as a small PNG; header X-Frame-Index says which."""
         i, png = ctl().latest_thumbnail(name)
         return Response(png, media_type="image/png", headers={"X-Frame-Index": str(i)})
 
     @app.get("/v1/sessions/{name}/frames/{index}/image", tags=["sessions"], response_class=Response,
-             responses={200: {"content": {"image/png": {}}}})
+             responses={200: {"content": {"image/png": {}}}, **png_errors})
     def frame_image(index: int, name: str = _name()) -> Response:
         return Response(ctl().frame_png(name, index), media_type="image/png")
 
     @app.get("/v1/sessions/{name}/frames/{index}/thumbnail", tags=["sessions"], response_class=Response,
-             responses={200: {"content": {"image/png": {}}}})
+             responses={200: {"content": {"image/png": {}}}, **png_errors})
     def frame_thumbnail(index: int, name: str = _name()) -> Response:
         return Response(ctl().frame_png(name, index, thumbnail=True), media_type="image/png")
 
     @app.get("/v1/sessions/{name}/backgrounds/{index}/image", tags=["sessions"], response_class=Response,
-             responses={200: {"content": {"image/png": {}}}})
+             responses={200: {"content": {"image/png": {}}}, **png_errors})
     def background_image(index: int, name: str = _name()) -> Response:
         return Response(ctl().background_png(name, index), media_type="image/png")
 
     # ---- live status -----------------------------------------------------------------------------------------
-    @app.get("/v1/status", tags=["status"])
+    @app.get("/v1/status", tags=["status"], response_model=StatusResponse, responses=error_responses(422))
     async def status(since: int = Query(0, ge=0, description="token of the last status you have"),
                      wait: float = Query(0.0, ge=0, le=MAX_WAIT_S,
                                          description="seconds to wait for a change (long poll)")
@@ -236,7 +262,10 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
             out.estop = c.driver.estopped
         return out
 
-    @app.get("/v1/events", tags=["status"])
+    @app.get("/v1/events", tags=["status"], response_class=EventSourceResponse,
+             responses={200: {"content": {"text/event-stream": {}},
+                              "description": "server-sent events; each one's data is a RigEvent's data"},
+                        **error_responses(422)})
     async def events(request: Request, since: int | None = Query(None, ge=0)) -> EventSourceResponse:
         """Server-sent events: ``progress`` (frame i/N, pose, ETA), ``state``, ``servos``, ``fault``,
         ``estop``. Each event's id is its change token; reconnect with Last-Event-ID (or ?since=)."""
@@ -264,8 +293,3 @@ def _name():
 
     return PathParam(..., pattern=NAME_PATH, description="session name")
 
-
-def settings_for(config: str | Path | None, data_dir: str | Path, host: str, port: int,
-                 token: str | None) -> RigSettings:
-    return RigSettings(config=str(config) if config else None, data_dir=str(data_dir), host=host, port=port,
-                       token=token)

@@ -60,6 +60,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from lightdome.common.observability import instrument
 from lightdome.common.security import BodySizeLimit, token_dependency
 from lightdome.common.settings import ServiceSettings
+from lightdome.models.api import error_responses
+from lightdome.models.dome import CameraInfo, DomeHealth, ExposureState, ScanTruth
 from lightdome.models.rig_config import RigConfig
 from lightdome.models.scene import Scene
 
@@ -377,20 +379,21 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
     app.state.get_world = get_world
     instrument(app, "dome").register(_WorldCollector(lambda: state["world"]))
 
-    @app.get("/healthz", tags=["health"])
-    def healthz() -> dict:
+    @app.get("/healthz", tags=["health"], response_model=DomeHealth)
+    def healthz() -> DomeHealth:
         w = get_world()
-        return {"ok": True, "scene": w.scene.name, "emulator": w.positions is not None}
+        return DomeHealth(ok=True, scene=w.scene.name, emulator=w.positions is not None)
 
-    @app.get("/v1/camera/info", tags=["camera"])
-    def camera_info() -> dict:
-        return get_world().camera_info()
+    @app.get("/v1/camera/info", tags=["camera"], response_model=CameraInfo)
+    def camera_info() -> CameraInfo:
+        return CameraInfo.model_validate(get_world().camera_info())
 
-    @app.put("/v1/camera/exposure", tags=["camera"], dependencies=[Depends(auth)])
-    def set_exposure(body: ExposureRequest) -> dict:
+    @app.put("/v1/camera/exposure", tags=["camera"], dependencies=[Depends(auth)], response_model=ExposureState,
+             responses=error_responses(401, 422))
+    def set_exposure(body: ExposureRequest) -> ExposureState:
         w = get_world()
         w.exposure_ms = body.exposure_ms
-        return {"exposure_ms": w.exposure_ms}
+        return ExposureState(exposure_ms=w.exposure_ms)
 
     def formats():  # a fresh Query per endpoint
         return Query("png", pattern="^(png|npy)$", description="png (8-bit RGB) or npy (uint8 H×W×3 array)")
@@ -442,29 +445,33 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
             raise HTTPException(503, str(exc), headers={"Retry-After": "0"}) from exc
         return _image_response(image, meta, format)
 
-    @app.get("/v1/world", tags=["world"])
+    @app.get("/v1/world", tags=["world"], response_model=WorldStatus)
     def world_status() -> WorldStatus:
         return get_world().status()
 
-    @app.put("/v1/world/object", tags=["world"], dependencies=[Depends(auth)])
+    @app.put("/v1/world/object", tags=["world"], dependencies=[Depends(auth)], response_model=WorldStatus,
+             responses=error_responses(401, 422))
     def set_object(body: ObjectRequest) -> WorldStatus:
         w = get_world()
         w.object_present = body.present
         return w.status()
 
-    @app.put("/v1/world/lamp", tags=["world"], dependencies=[Depends(auth)])
+    @app.put("/v1/world/lamp", tags=["world"], dependencies=[Depends(auth)], response_model=WorldStatus,
+             responses=error_responses(401, 422))
     def set_lamp(body: LampRequest) -> WorldStatus:
         w = get_world()
         w.lamp_on = body.on
         return w.status()
 
-    @app.put("/v1/faults/camera", tags=["faults"], dependencies=[Depends(auth)])
+    @app.put("/v1/faults/camera", tags=["faults"], dependencies=[Depends(auth)], response_model=WorldStatus,
+             responses=error_responses(401, 422))
     def set_camera_faults(body: CameraFaults) -> WorldStatus:
         w = get_world()
         w.faults = body
         return w.status()
 
-    @app.delete("/v1/faults", tags=["faults"], dependencies=[Depends(auth)])
+    @app.delete("/v1/faults", tags=["faults"], dependencies=[Depends(auth)], response_model=WorldStatus,
+                responses=error_responses(401))
     def clear_faults() -> WorldStatus:
         w = get_world()
         w.faults = CameraFaults()
@@ -476,9 +483,9 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
         data, _ = get_world().scan()
         return Response(data, media_type="application/octet-stream")
 
-    @app.get("/v1/scanner/truth", tags=["scanner"])
-    def scan_truth() -> dict:
-        return get_world().scan()[1]
+    @app.get("/v1/scanner/truth", tags=["scanner"], response_model=ScanTruth)
+    def scan_truth() -> ScanTruth:
+        return ScanTruth.model_validate(get_world().scan()[1])
 
     return app
 

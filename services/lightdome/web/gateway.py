@@ -34,6 +34,8 @@ from starlette.background import BackgroundTask
 
 from lightdome.common.observability import JsonFormatter, mount_metrics  # noqa: F401 (web/cli.py)
 from lightdome.common.security import BodySizeLimit, validate_name
+from lightdome.models.api import error_responses
+from lightdome.models.gateway import AuthCheck, QualityPictures
 from lightdome.models.render_request import RenderRequest
 from lightdome.web.settings import BACKENDS, GatewaySettings
 
@@ -182,7 +184,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
                              backends={k: v is not None for k, v in settings.backend_urls().items()},
                              truth_available=settings.mode == "sim")
 
-    @app.get("/api/auth/check", tags=["dashboard"])
+    @app.get("/api/auth/check", tags=["dashboard"], response_model=AuthCheck, responses=error_responses(401))
     async def auth_check(request: Request):
         """200 when the bearer token is right (or none is needed), 401 otherwise. Used by the prompt."""
         if settings.token is None:
@@ -197,7 +199,9 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
 
     # ----------------------------------------------------------------- ground truth (sim mode)
     @app.post("/api/truth", tags=["dashboard"], response_class=Response,
-              responses={200: {"content": {"image/png": {}}}})
+              responses={200: {"content": {"image/png": {}}},
+                         **error_responses(404, 422, 503, e404="the gateway is in hardware mode",
+                                           e503="a ground-truth render is already running (Retry-After)")})
     async def truth(request: Request, alpha: bool = False):
         """The simulator's exact image for a render request (``lightdome sim truth``), PNG; ``?alpha=true``:
         RGBA with alpha 255 on the object's pixels and 0 elsewhere (``--alpha``), as the render service's."""
@@ -275,7 +279,11 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
                         media_type=jr.headers.get("content-type", "application/json"))
 
     # ----------------------------------------------------------------- quality pictures
-    @app.get("/api/quality/{object_id}", tags=["dashboard"])
+    @app.get("/api/quality/{object_id}", tags=["dashboard"], response_model=QualityPictures,
+             response_model_exclude_unset=True,
+             responses=error_responses(404, 409, 422, 503, e404="no BTF store of that name",
+                                       e409="the store cannot be read (being written, or damaged)",
+                                       e503="the gateway has no --objects-dir"))
     async def quality(object_id: str):
         """Per-patch data for the quality pictures (residual histogram, rank per patch on the texture
         layout, hemisphere coverage), read from the object's BTF store in --objects-dir."""
