@@ -162,7 +162,7 @@ def rig_router(world: World, auth) -> APIRouter:
 
     @r.get("/healthz")
     def healthz():
-        return {"status": "ok", "service": "rig"}
+        return {"ok": True, "service": "rig", "estop": not world.torque, "fault": None}
 
     @r.get("/v1/servos")
     def servos():
@@ -182,12 +182,12 @@ def rig_router(world: World, auth) -> APIRouter:
         world.pose = new
         world.torque = True
         world.emit("servos", {})
-        return {"pose": world.pose}
+        return {"measured": world.pose}
 
     @r.post("/v1/home", dependencies=[Depends(auth)])
     def home():
         world.pose = {"alpha": 0.0, "beta": 0.0, "gamma": 0.0, "lambda": 30.0}
-        return {"pose": world.pose}
+        return {"measured": world.pose}
 
     @r.post("/v1/estop", dependencies=[Depends(auth)])
     def estop():
@@ -196,8 +196,8 @@ def rig_router(world: World, auth) -> APIRouter:
         return {"estop": True}
 
     @r.post("/v1/reboot", dependencies=[Depends(auth)])
-    def reboot(req: RebootRequest):
-        return {"rebooted": req.axes or list(AXES)}
+    def reboot(req: RebootRequest | None = None):
+        return {"rebooted": (req.axes if req else None) or list(AXES)}
 
     @r.get("/v1/plans")
     def plans():
@@ -284,7 +284,6 @@ def rig_router(world: World, auth) -> APIRouter:
     def session(name: str):
         return info(get(name))
 
-    @r.post("/v1/sessions/{name}/{action}", dependencies=[Depends(auth)])
     def act(name: str, action: str):
         s = get(name)
         with world.lock:
@@ -297,14 +296,23 @@ def rig_router(world: World, auth) -> APIRouter:
                 s.update(state="running", exit_status=None, reason=None)
                 if restart:
                     threading.Thread(target=run_session, args=(name,), daemon=True).start()
-            elif action not in ("pause", "resume", "abort"):
-                raise HTTPException(404, f"unknown action {action!r}")
             else:
                 raise HTTPException(409, f"cannot {action} a session that is {s['state']}")
         world.emit("state", {"session": name, "state": s["state"]})
         return info(s)
 
-    @r.get("/v1/sessions/{name}/frames/{index}/{kind}")
+    @r.post("/v1/sessions/{name}/pause", dependencies=[Depends(auth)])
+    def pause(name: str):
+        return act(name, "pause")
+
+    @r.post("/v1/sessions/{name}/resume", dependencies=[Depends(auth)])
+    def resume(name: str):
+        return act(name, "resume")
+
+    @r.post("/v1/sessions/{name}/abort", dependencies=[Depends(auth)])
+    def abort(name: str):
+        return act(name, "abort")
+
     def frame(name: str, index: int, kind: str):
         s = get(name)
         if not 0 <= index < s["progress"]["frame"]:
@@ -314,6 +322,14 @@ def rig_router(world: World, auth) -> APIRouter:
         img[..., 0] = (index * 37) % 255
         img[h // 4: 3 * h // 4, w // 4: 3 * w // 4, 1] = 200
         return Response(png(img), media_type="image/png")
+
+    @r.get("/v1/sessions/{name}/frames/{index}/image")
+    def frame_image(name: str, index: int):
+        return frame(name, index, "image")
+
+    @r.get("/v1/sessions/{name}/frames/{index}/thumbnail")
+    def frame_thumbnail(name: str, index: int):
+        return frame(name, index, "thumbnail")
 
     @r.get("/v1/events")
     async def events(request: Request):
@@ -336,7 +352,7 @@ def jobs_router(world: World, auth) -> APIRouter:
 
     @r.get("/healthz")
     def healthz():
-        return {"status": "ok", "service": "jobs"}
+        return {"ok": True, "queue": "lightdome"}
 
     def run_job(jid: str) -> None:
         j = world.jobs[jid]
@@ -400,14 +416,6 @@ def jobs_router(world: World, auth) -> APIRouter:
     def job(jid: str):
         return status(get(jid))
 
-    @r.get("/v1/jobs/{jid}/report")
-    def job_report(jid: str):
-        j = get(jid)
-        if j["state"] != "succeeded":
-            raise HTTPException(409, f"job {jid} has no report: it is {j['state']}")
-        return report()
-
-    @r.post("/v1/jobs/{jid}/{action}", dependencies=[Depends(auth)])
     def act(jid: str, action: str):
         j = get(jid)
         if action == "cancel" and j["state"] in ("queued", "running"):
@@ -418,6 +426,14 @@ def jobs_router(world: World, auth) -> APIRouter:
         else:
             raise HTTPException(409, f"cannot {action} a job that is {j['state']}")
         return status(j)
+
+    @r.post("/v1/jobs/{jid}/cancel", dependencies=[Depends(auth)])
+    def cancel(jid: str):
+        return act(jid, "cancel")
+
+    @r.post("/v1/jobs/{jid}/retry", dependencies=[Depends(auth)])
+    def retry(jid: str):
+        return act(jid, "retry")
 
     @r.get("/v1/jobs/{jid}/events")
     async def events(jid: str, request: Request):
@@ -441,7 +457,7 @@ def render_router(world: World) -> APIRouter:
 
     @r.get("/healthz")
     def healthz():
-        return {"status": "ok", "service": "render"}
+        return {"ok": True, "stores_dir": world.data_dir, "in_flight": 0}
 
     @r.get("/v1/objects")
     def objects():

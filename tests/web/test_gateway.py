@@ -46,7 +46,7 @@ def test_actions_need_the_token_which_the_gateway_forwards(stack):
     r = httpx.post(f"{stack.web}/api/rig/v1/jog", json=body, headers={"Authorization": "Bearer wrong"})
     assert r.status_code == 401 and r.json()["detail"] == "wrong token"
     r = httpx.post(f"{stack.web}/api/rig/v1/jog", json=body, headers={"Authorization": f"Bearer {stack.token}"})
-    assert r.status_code == 200 and r.json()["pose"]["alpha"] == 10
+    assert r.status_code == 200 and r.json()["measured"]["alpha"] == 10
     # a move past a soft limit: the backend's 422 and its message reach the client unchanged
     r = httpx.post(f"{stack.web}/api/rig/v1/jog", json={"pose": {"beta": 120}},
                    headers={"Authorization": f"Bearer {stack.token}"})

@@ -4,6 +4,8 @@
 // Reading needs no token. Actions (anything that moves hardware or changes data) send the bearer token
 // kept in sessionStorage; when there is none, or the service answers 401, the token dialog asks once.
 
+import { GATEWAY, api } from "./endpoints.js";
+
 const TOKEN_KEY = "lightdome.token";
 
 export class ApiError extends Error {
@@ -68,7 +70,7 @@ export function promptToken(why) {
       const t = input.value.trim();
       if (!t) return;
       // Check it before keeping it, so a typo is caught here and not by the next action.
-      const r = await fetch("/api/auth/check", { headers: { Authorization: `Bearer ${t}` } });
+      const r = await fetch(GATEWAY.authCheck, { headers: { Authorization: `Bearer ${t}` } });
       if (r.status === 401) { err.textContent = "That token is not right. Try again."; input.select(); return; }
       setToken(t);
       done(t);
@@ -88,7 +90,7 @@ export function promptToken(why) {
  * opts: {method, body (JSON-encoded), action (true: needs the token), raw (return the Response), signal}.
  */
 export async function call(service, path, opts = {}) {
-  const url = service ? `/api/${service}${path}` : path;
+  const url = service ? api(service, path) : path;
   const method = opts.method || (opts.body !== undefined ? "POST" : "GET");
   const attempt = async () => {
     const headers = { Accept: "application/json" };

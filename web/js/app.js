@@ -1,6 +1,6 @@
 // Dashboard shell: hash routing between pages, service health in the header, the e-stop.
 import { call, setTokenRequired, showError, toast } from "./api.js";
-import { RIG } from "./endpoints.js";
+import { GATEWAY, RIG } from "./endpoints.js";
 import * as rig from "./pages/rig.js";
 import * as capture from "./pages/capture.js";
 import * as jobs from "./pages/jobs.js";
@@ -37,7 +37,7 @@ async function pollHealth() {
   const list = document.getElementById("services");
   const banner = document.getElementById("banner");
   try {
-    const r = await fetch("/healthz", { cache: "no-store" });
+    const r = await fetch(GATEWAY.health, { cache: "no-store" });
     const body = await r.json();
     ctx.health = body.backends || {};
     list.replaceChildren(...Object.entries(ctx.health).map(([name, b]) => {
@@ -78,7 +78,7 @@ async function estop() {
 
 async function start() {
   try {
-    ctx.config = await call("", "/api/config");
+    ctx.config = await call("", GATEWAY.config);
     setTokenRequired(ctx.config.token_required);
   } catch (e) { showError(e); }
   const badge = document.getElementById("mode-badge");

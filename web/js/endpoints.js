@@ -1,41 +1,48 @@
 // Every backend path the dashboard uses, in one place, so that following a backend's API is one edit.
 // Paths are relative to the service: call("rig", RIG.status) goes to /api/rig/v1/status.
+//
+// Each entry's comment starts with the HTTP method(s) the pages use; a parameter with a fixed set of
+// values says so ("a: pause|resume|abort"). tests/web/test_endpoints.py reads this file and checks every
+// path and method against the real services' OpenAPI (rig, job API, render service, gateway).
 
 export const RIG = {
-  status: "/v1/status",
-  servos: "/v1/servos",
-  jog: "/v1/jog",                    // POST {pose: {axis: degrees}, relative}
-  home: "/v1/home",                  // POST
+  status: "/v1/status",              // GET ?since=&wait=: StatusResponse
+  servos: "/v1/servos",              // GET: [ServoInfo]
+  jog: "/v1/jog",                    // POST {pose: {axis: degrees}, relative} -> {measured}
+  home: "/v1/home",                  // POST -> {measured}
   estop: "/v1/estop",                // POST
   reboot: "/v1/reboot",              // POST {axes: [axis]}
-  rig: "/v1/rig",                    // rig configuration (axes with soft limits), estop, active session
+  rig: "/v1/rig",                    // GET: rig configuration (axes with soft limits), estop, active session
   plans: "/v1/plans",                // GET: built-in plans, {name: description}
   estimate: "/v1/plans/estimate",    // POST {plan} -> PlanEstimate {frames, total_s, ...}
-  scenes: "/v1/scenes",              // GET: built-in scenes (sim mode)
   sessions: "/v1/sessions",          // GET list, POST {name, plan}
-  events: "/v1/events",              // SSE: progress | state | servos | fault | estop
-  session: (id) => `/v1/sessions/${encodeURIComponent(id)}`,
-  sessionAction: (id, a) => `/v1/sessions/${encodeURIComponent(id)}/${a}`, // pause|resume|abort
-  frame: (id, i) => `/v1/sessions/${encodeURIComponent(id)}/frames/${i}/image`,
-  thumbnail: (id, i) => `/v1/sessions/${encodeURIComponent(id)}/frames/${i}/thumbnail`,
+  events: "/v1/events",              // GET (SSE): progress | state | servos | fault | estop
+  session: (id) => `/v1/sessions/${encodeURIComponent(id)}`, // GET: SessionInfo
+  sessionAction: (id, a) => `/v1/sessions/${encodeURIComponent(id)}/${a}`, // POST; a: pause|resume|abort
+  frame: (id, i) => `/v1/sessions/${encodeURIComponent(id)}/frames/${i}/image`, // GET: PNG
+  thumbnail: (id, i) => `/v1/sessions/${encodeURIComponent(id)}/frames/${i}/thumbnail`, // GET: PNG
 };
 
 export const JOBS = {
-  jobs: "/v1/jobs",                  // GET list, POST {capture, object, ...}
-  job: (id) => `/v1/jobs/${encodeURIComponent(id)}`,
-  action: (id, a) => `/v1/jobs/${encodeURIComponent(id)}/${a}`, // cancel|retry
-  events: (id) => `/v1/jobs/${encodeURIComponent(id)}/events`,
-  report: (id) => `/v1/jobs/${encodeURIComponent(id)}/report`,
+  jobs: "/v1/jobs",                  // GET list (jobs are submitted through GATEWAY.process)
+  job: (id) => `/v1/jobs/${encodeURIComponent(id)}`, // GET: JobStatus
+  action: (id, a) => `/v1/jobs/${encodeURIComponent(id)}/${a}`, // POST; a: cancel|retry
+  events: (id) => `/v1/jobs/${encodeURIComponent(id)}/events`, // GET (SSE)
 };
 
 export const RENDER = {
-  objects: "/v1/objects",
-  object: (id) => `/v1/objects/${encodeURIComponent(id)}`,
+  objects: "/v1/objects",            // GET: {objects: [...]}
+  object: (id) => `/v1/objects/${encodeURIComponent(id)}`, // GET: ObjectDetail, with the quality report
   renders: (id) => `/v1/objects/${encodeURIComponent(id)}/renders`, // POST RenderRequest; ?alpha=true: RGBA PNG
 };
 
-// The gateway's own endpoints (not proxied).
+// The gateway's own endpoints (not proxied): call("", GATEWAY.config).
 export const GATEWAY = {
+  health: "/healthz",                // GET: every backend's state
+  config: "/api/config",             // GET: mode, scene, token_required, backends
+  authCheck: "/api/auth/check",      // GET with the bearer token: 200 or 401
+  process: "/api/process",           // POST {session, object?, params?}: a job for a finished session
+  quality: (id) => `/api/quality/${encodeURIComponent(id)}`, // GET: data of the quality pictures
   truth: "/api/truth",               // POST {scene, request}; ?alpha=true: RGBA PNG (alpha = object)
 };
 

@@ -7,7 +7,8 @@ const ACTIVE = new Set(["running", "pausing", "paused", "aborting", "starting"])
 export const sessionName = (s) => s.name ?? s.id ?? s.session_id ?? s.session;
 
 export function mount(main, ctx) {
-  const sceneSel = h("select", { id: "scene" });
+  // The dome's scene is fixed when the dome starts (`lightdome sim dome --scene`): shown, not chosen.
+  const sceneOut = h("output", { id: "scene" }, ctx.config.scene || "unknown");
   const planSel = h("select", { id: "plan" });
   const planText = h("textarea", { id: "plan-json", rows: 5, cols: 40, placeholder: '{"grid": ...}  (optional: a plan as JSON instead of a built-in)' });
   const nameIn = h("input", { id: "session-name", type: "text", placeholder: "automatic", pattern: "[A-Za-z0-9][A-Za-z0-9._-]{0,63}" });
@@ -33,7 +34,7 @@ export function mount(main, ctx) {
     h("div", { class: "grid" },
       h("div", { class: "card" },
         h("h2", {}, "New session"),
-        simOnly ? h("p", {}, h("label", { for: "scene" }, "Scene (simulated dome) "), sceneSel) : h("p", { class: "muted" }, "Object: whatever is on the platform."),
+        simOnly ? h("p", {}, h("label", { for: "scene" }, "Scene (simulated dome) "), sceneOut) : h("p", { class: "muted" }, "Object: whatever is on the platform."),
         h("p", {}, h("label", { for: "plan" }, "Plan "), planSel),
         h("p", {}, h("label", { for: "plan-json" }, "Or a plan as JSON"), h("br"), planText),
         h("p", {}, h("label", { for: "session-name" }, "Session name "), nameIn),
@@ -84,16 +85,11 @@ export function mount(main, ctx) {
 
   async function loadChoices() {
     try {
-      const [plans, scenes] = await Promise.all([
-        call("rig", RIG.plans), simOnly ? call("rig", RIG.scenes).catch(() => []) : Promise.resolve([])]);
+      const plans = await call("rig", RIG.plans);
       // {name: description} (the rig service), or a list of names / {name} objects
       const planList = Array.isArray(plans) ? plans.map((p) => (typeof p === "string" ? [p, ""] : [p.name, p.description || ""]))
         : Object.entries(plans);
       planSel.replaceChildren(...planList.map(([n, d]) => h("option", { value: n, title: d }, d ? `${n} – ${d}` : n)));
-      let sceneNames = (Array.isArray(scenes) ? scenes : scenes.scenes || []).map((s) => (typeof s === "string" ? s : s.name));
-      // The dome's scene is fixed when it starts; without a list from the rig, show that one.
-      if (!sceneNames.length && ctx.config.scene) sceneNames = [ctx.config.scene];
-      sceneSel.replaceChildren(...sceneNames.map((n) => h("option", { value: n, selected: n === ctx.config.scene }, n)));
       updateEstimate();
     } catch (e) {
       estimate.textContent = `Rig service unavailable: ${e.message}`;
@@ -199,7 +195,6 @@ export function mount(main, ctx) {
   }
 
   planSel.addEventListener("change", () => { planText.value = ""; updateEstimate(); });
-  sceneSel.addEventListener("change", updateEstimate);
   planText.addEventListener("change", updateEstimate);
   pauseBtn.disabled = resumeBtn.disabled = abortBtn.disabled = true;
   loadChoices();

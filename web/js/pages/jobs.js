@@ -1,6 +1,6 @@
 // Jobs page: processing jobs with stages, progress, timings and errors; cancel, retry; the quality report.
 import { call, fmtNum, fmtSeconds, h, showError, stream } from "../api.js";
-import { JOBS, RENDER, RIG, api } from "../endpoints.js";
+import { GATEWAY, JOBS, RENDER, RIG, api } from "../endpoints.js";
 import { hemisphere, histogram, rankHeatmap } from "../charts.js";
 
 const ACTIVE = new Set(["queued", "running"]);
@@ -108,7 +108,7 @@ export function mount(main) {
       if (paramsIn.value.trim()) {
         try { body.params = JSON.parse(paramsIn.value); } catch (e) { throw new Error(`parameters are not valid JSON: ${e.message}`); }
       }
-      const j = await call("", "/api/process", { body, action: true });
+      const j = await call("", GATEWAY.process, { body, action: true });
       await refresh();
       select(jobId(j));
     } catch (e) { showError(e, formErr); } finally { submitBtn.disabled = false; }
@@ -171,12 +171,13 @@ export function mount(main) {
     } else renderReport(reportBox, null);
   }
 
-  /** Figures from the BTF store's quality report (render service), pictures' data from the gateway. */
+  /** Figures from the BTF store's quality report (the render service's object, `quality`), pictures'
+   * data from the gateway. The job API keeps no report of its own: the store is where it lives. */
   async function loadReport(j) {
     const obj = objectOf(j);
     const [figures, pictures] = await Promise.all([
-      call("render", RENDER.object(obj)).then((o) => o.quality || {}).catch(() => call("jobs", JOBS.report(jobId(j)))),
-      call("", `/api/quality/${encodeURIComponent(obj)}`).catch(() => ({})),
+      call("render", RENDER.object(obj)).then((o) => o.quality || {}),
+      call("", GATEWAY.quality(obj)).catch(() => ({})),
     ]);
     return { ...figures, ...pictures };
   }

@@ -1,6 +1,6 @@
 // Objects page: the BTF stores, their provenance and their compression table beside the paper's.
 import { call, fmtNum, h } from "../api.js";
-import { RENDER } from "../endpoints.js";
+import { GATEWAY, RENDER } from "../endpoints.js";
 import { renderReport } from "./jobs.js";
 
 // The paper's can (72 images): images per patch and channel.
@@ -40,7 +40,7 @@ export function mount(main) {
         h("dl", { class: "kv", id: "provenance" }, ...Object.entries(prov).flatMap(([k, v]) =>
           [h("dt", {}, k), h("dd", {}, typeof v === "object" ? JSON.stringify(v) : String(v))])),
         h("h2", {}, "Quality"), pictures);
-      const pics = await call("", `/api/quality/${encodeURIComponent(id)}`).catch(() => ({}));
+      const pics = await call("", GATEWAY.quality(id)).catch(() => ({}));
       renderReport(pictures, { ...q, ...pics });
     } catch (e) {
       detail.replaceChildren(h("p", { class: "down-state" }, `Cannot load ${id}: ${e.message}`));
