@@ -47,7 +47,7 @@ def endpoints() -> list[tuple[str, str, str, list[str], set[str]]]:
             paths = []
             for combo in itertools.product(*(choices[a] for a in args)):
                 values = dict(zip(args, combo, strict=True))
-                paths.append(re.sub(r"\$\{(?:encodeURIComponent\()?(\w+)\)?\}", lambda g: values[g.group(1)],
+                paths.append(re.sub(r"\$\{(?:encodeURIComponent\()?(\w+)\)?\}", lambda g, v=values: v[g.group(1)],
                                     m.group("tpl")))
             out.append((group, m.group("key"), m.group("tpl"), paths, methods))
     return out
