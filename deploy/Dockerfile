@@ -10,13 +10,13 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 
 ENV PYTHONUNBUFFERED=1 \
-    PYOPENGL_PLATFORM=egl \
-    LIGHTDOME_WEB_STATIC=/opt/lightdome/web
+    PYOPENGL_PLATFORM=egl
 
 WORKDIR /opt/lightdome
 # Dependencies first (cached across code changes), then the code.
 COPY pyproject.toml README.md ./
 COPY services ./services
+# the dashboard's source; services/lightdome/web/dashboard links to it and the wheel takes its files
 COPY web ./web
 COPY deploy/rig-hardware.yaml /etc/lightdome/rig.yaml
 RUN pip install --no-cache-dir .

@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from PIL import Image
 
 from lightdome.web.gateway import create_app
-from lightdome.web.settings import DEFAULT_STATIC_DIR, GatewaySettings
+from lightdome.web.settings import GatewaySettings, dashboard_dir
 from tests.conftest import wait_for
 from tests.web.conftest import free_port
 
@@ -166,7 +166,7 @@ def test_dashboard_files_are_served_and_load_nothing_from_outside(stack):
     assert httpx.get(f"{stack.web}/js/app.js").headers["content-type"].startswith(("text/javascript",
                                                                                    "application/javascript"))
     # Offline: no asset refers to another origin.
-    for f in DEFAULT_STATIC_DIR.rglob("*"):
+    for f in dashboard_dir().rglob("*"):
         if f.suffix in (".html", ".js", ".css"):
             text = f.read_text()
             assert not re.search(r"""(src|href)\s*=\s*["']https?://|@import\s+url\(\s*["']?https?:|from\s+["']https?://""",

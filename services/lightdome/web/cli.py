@@ -24,7 +24,7 @@ def register(app: typer.Typer) -> None:
                                           help="where the rig writes capture stores"),
         objects_dir: Path = typer.Option(None, envvar="LIGHTDOME_OBJECTS_DIR",
                                          help="where processing writes BTF stores (names the job's output)"),
-        static_dir: Path = typer.Option(None, help="dashboard files (default: the checkout's web/)"),
+        static_dir: Path = typer.Option(None, help="dashboard files (default: the installed package's lightdome/web/dashboard)"),
     ) -> None:
         """Serve the web gateway and the browser dashboard: one origin in front of rig, jobs and render.
 

@@ -5,15 +5,21 @@ from __future__ import annotations
 import os
 import shlex
 import sys
+from importlib import resources
 from pathlib import Path
 
 from pydantic import Field, field_validator
 
 from lightdome.common.settings import ServiceSettings
 
-# The dashboard's static files live at the repository root (web/), beside services/.  In the image the
-# checkout is copied whole, so the same relative path holds; LIGHTDOME_WEB_STATIC overrides it.
-DEFAULT_STATIC_DIR = Path(__file__).resolve().parents[3] / "web"
+
+def dashboard_dir() -> Path:
+    """The dashboard's static files: package data ``lightdome/web/dashboard/``, found the same way in a
+    checkout, an editable and a non-editable install. In the repository that folder is a link to the
+    top-level ``web/`` (the dashboard's source); a wheel holds the files themselves (pyproject.toml,
+    package-data). LIGHTDOME_WEB_STATIC or ``--static-dir`` point the gateway elsewhere."""
+    return Path(str(resources.files("lightdome.web").joinpath("dashboard")))
+
 
 # Backends the gateway fronts: /api/<name>/<path> -> <url>/<path>.
 BACKENDS = ("rig", "jobs", "render")
@@ -33,8 +39,8 @@ class GatewaySettings(ServiceSettings):
                                  description="job API base URL (env LIGHTDOME_JOBS_URL)")
     render_url: str | None = Field(default_factory=lambda: _env_url("render"),
                                    description="render service base URL (env LIGHTDOME_RENDER_URL)")
-    static_dir: Path = Field(default_factory=lambda: Path(os.environ.get("LIGHTDOME_WEB_STATIC",
-                                                                         DEFAULT_STATIC_DIR)))
+    static_dir: Path = Field(default_factory=lambda: Path(os.environ.get("LIGHTDOME_WEB_STATIC") or dashboard_dir()),
+                             description="the dashboard's files (env LIGHTDOME_WEB_STATIC); default: the package's")
     mode: str = Field(default_factory=lambda: os.environ.get("LIGHTDOME_MODE", "sim"),
                       description="'sim' (simulated dome: ground truth is offered) or 'hardware'")
     scene: str | None = Field(default_factory=lambda: os.environ.get("LIGHTDOME_SCENE") or None,
