@@ -14,7 +14,6 @@ from pathlib import Path
 import typer
 
 CONTRACT_MODULES = (
-    "lightdome.hardware.contract",
     "lightdome.sim.contract",
     "lightdome.rig.contract",
     "lightdome.pipeline.contract",

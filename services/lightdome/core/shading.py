@@ -103,11 +103,6 @@ def deformed_frames(frame: np.ndarray, jac: np.ndarray) -> np.ndarray:
     return np.stack([t2, b2, n2], axis=-2)
 
 
-def to_local(frame: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """World (object-frame) unit vectors d (…, 3) in patch frames (…, 3, 3) → local vectors (n = +z)."""
-    return np.einsum("...ij,...j->...i", frame, d)
-
-
 def local_to_angles(local: np.ndarray) -> np.ndarray:
     """(…, 3) local unit vectors → (…, 2) (θ, φ) in degrees, φ in [-180, 180)."""
     theta = np.degrees(np.arccos(np.clip(local[..., 2], -1.0, 1.0)))

@@ -112,14 +112,6 @@ class RangeScanner(Protocol):
     def close(self) -> None: ...
 
 
-@runtime_checkable
-class LightArm(Protocol):
-    """The lamp on its arm: λ in degrees (see conventions), and the lamp itself."""
-
-    def move_to(self, lambda_deg: float) -> float: ...  # returns the measured λ
-    def set_lamp(self, on: bool) -> None: ...
-
-
 class HardwareError(RuntimeError):
     """A device reported a fault that needs a person or a reboot (not retried automatically)."""
 

@@ -150,7 +150,7 @@ class SimDomeWorld(_Client):
         return self.set_object_present(True)
 
     def set_lamp(self, on: bool) -> dict:
-        """Switch the dome's lamp on or off (the ``LightArm.set_lamp`` of the simulation)."""
+        """Switch the dome's lamp on or off."""
         return self._call("PUT", "/v1/world/lamp", json={"on": bool(on)}).json()
 
     def set_camera_faults(self, drop_next: int = 0, drop_probability: float = 0.0,

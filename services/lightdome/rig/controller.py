@@ -439,12 +439,5 @@ class RigController:
             raise NotFound(f"session {name!r} has no background plate {index}")
         return encode_png(np.asarray(store.group["backgrounds"][index]))
 
-    # ---- status -------------------------------------------------------------------------------------------
-    def wait_for_change(self, since: int, timeout_s: float) -> int:
-        deadline = time.monotonic() + timeout_s
-        while self.feed.token <= since and time.monotonic() < deadline:
-            time.sleep(0.05)
-        return self.feed.token
-
 
 __all__ = ["RigController", "Conflict", "NotFound", "SoftLimitError", "encode_png"]
