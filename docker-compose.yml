@@ -66,7 +66,8 @@ services:
 
   jobs:
     <<: *lightdome
-    command: ["jobs-api", "--host", "0.0.0.0", "--port", "8030"]
+    command: ["jobs-api", "--host", "0.0.0.0", "--port", "8030", "--data-root", "/data",
+              "--objects-dir", "/data/objects", "--captures-dir", "/data/captures"]
     depends_on:
       redis: {condition: service_healthy}
     volumes: ["captures:/data/captures:ro", "objects:/data/objects"]

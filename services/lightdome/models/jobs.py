@@ -107,7 +107,12 @@ class JobRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     capture: str = Field(..., min_length=1, description="capture store URL or path (opened read-only)")
     scan: str = Field(..., min_length=1, description="range scan mesh (PLY); truth JSON may sit beside it")
-    out: str = Field(..., min_length=1, description="BTF store URL or path to write")
+    out: str = Field(..., min_length=1, description="BTF store to write: an absolute path inside the job "
+                     "API's objects folder (or an object-storage URL). The job writes <out>.partial-<job> "
+                     "and renames it to out only when it succeeded")
+    replace: bool = Field(False, description="replace the BTF store already at out (without it such a job "
+                                             "is refused with 409); the old store stays until the new one "
+                                             "is complete. A capture store is never replaced")
     params: PipelineParams = Field(default_factory=PipelineParams)
 
 

@@ -21,21 +21,55 @@ from lightdome.pipeline.board import TERMINAL, open_board
 from lightdome.pipeline.settings import PipelineSettings
 
 
+def _inside(p: Path, root: str) -> bool:
+    return p.is_relative_to(Path(root).resolve())
+
+
 def _check_paths(req: JobRequest, settings: PipelineSettings) -> None:
-    """400 with a reason for inputs that cannot work (so the job never starts)."""
+    """400 with a reason for inputs that cannot work or would write where no job may (so the job never
+    starts); 409 when out already holds a store and the request does not say ``replace``."""
+    from lightdome.pipeline.stages import is_capture_store
+
     for field in ("capture", "scan", "out"):
         value = getattr(req, field)
         if "://" in value:
             continue  # fsspec URL: checked by the worker
+        if not Path(value).is_absolute():
+            raise HTTPException(400, f"{field} {value!r} is a relative path; the job API takes absolute paths "
+                                     "(the workers do not share its working directory)")
         p = Path(value).resolve()
-        if settings.data_root and not p.is_relative_to(Path(settings.data_root).resolve()):
+        if settings.data_root and not _inside(p, settings.data_root):
             raise HTTPException(400, f"{field} {value!r} is outside the data root {settings.data_root!r}")
     if "://" not in req.capture and not (Path(req.capture) / "zarr.json").is_file():
         raise HTTPException(400, f"capture {req.capture!r} is not a zarr store (no zarr.json)")
     if "://" not in req.scan and not Path(req.scan).is_file():
         raise HTTPException(400, f"scan {req.scan!r} does not exist")
-    if Path(req.out).resolve() == Path(req.capture).resolve():
-        raise HTTPException(400, "out must not be the capture store")
+    if "://" in req.out:
+        return
+    out = Path(req.out).resolve()
+    if settings.objects_dir and not (_inside(out, settings.objects_dir) and out != Path(settings.objects_dir).resolve()):
+        raise HTTPException(400, f"out {req.out!r} is outside the objects folder {settings.objects_dir!r}")
+    if settings.captures_dir and _inside(out, settings.captures_dir):
+        raise HTTPException(400, f"out {req.out!r} lies in the captures folder {settings.captures_dir!r}; "
+                                 "a job never writes there")
+    if "://" not in req.capture:
+        cap = Path(req.capture).resolve()
+        if out == cap or out.is_relative_to(cap) or cap.is_relative_to(out):
+            raise HTTPException(400, "out must not be the capture store, lie inside it or contain it")
+    if "://" not in req.scan and Path(req.scan).resolve().is_relative_to(out):
+        raise HTTPException(400, "out must not contain the scan")
+    if is_capture_store(out):
+        raise HTTPException(400, f"out {req.out!r} is (or lies inside) a capture store; captures are never "
+                                 "overwritten")
+    for parent in out.parents:
+        if (parent / "zarr.json").is_file():
+            raise HTTPException(400, f"out {req.out!r} lies inside the zarr store {str(parent)!r}")
+    if out.exists() or out.is_symlink():
+        if not (out / "zarr.json").is_file():
+            raise HTTPException(409, f"out {req.out!r} exists and is not a zarr store; it is never replaced")
+        if not req.replace:
+            raise HTTPException(409, f"out {req.out!r} already holds a store; submit with \"replace\": true "
+                                     "to replace it (the old store stays until the new one is complete)")
 
 
 def stage_durations(events: list[dict]) -> list[tuple[str, float]]:
@@ -134,6 +168,16 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
             raise HTTPException(404, f"no job {job_id!r}")
         return JobStatus(**rec)
 
+    def _check_no_active_job(out: str) -> None:
+        """409 while another job that is not finished writes the same out."""
+        target = out if "://" in out else str(Path(out).resolve())
+        for rec in board().list():
+            r_out = (rec.get("request") or {}).get("out", "")
+            r_out = r_out if "://" in r_out else str(Path(r_out).resolve())
+            if rec["state"] not in TERMINAL and r_out == target:
+                raise HTTPException(409, f"job {rec['id']} ({rec['state']}) is writing {out!r}; wait for it "
+                                         "or cancel it first")
+
     registry = instrument(app, "pipeline")
     registry.register(JobBoardCollector(board))
 
@@ -148,6 +192,7 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
         from lightdome.pipeline.tasks import submit
 
         _check_paths(req, settings)
+        _check_no_active_job(req.out)
         try:  # parameters chosen from the capture (the patch count) are fixed before the job is queued
             spec = sizing.resolve(req.model_dump())
         except stages.JobInputError as exc:
@@ -170,6 +215,11 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
         if st.state in TERMINAL:
             raise HTTPException(409, f"job {job_id} is already {st.state}")
         board().cancel(job_id)
+        from lightdome.pipeline import stages
+
+        # the job's own partial store says so at once (a task that starts later marks it again)
+        stages.mark_work(stages.with_work_path(st.request.model_dump(), job_id), "cancelled",
+                         "the job was cancelled")
         return status_of(job_id)
 
     @app.post("/v1/jobs/{job_id}/retry", status_code=202, response_model=JobStatus,
@@ -181,6 +231,7 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
         st = status_of(job_id)
         if st.state not in ("failed", "cancelled"):
             raise HTTPException(409, f"only failed or cancelled jobs can be retried; job {job_id} is {st.state}")
+        _check_no_active_job(st.request.out)
         board().reset_for_retry(job_id)
         submit(celery(), board(), st.request.model_dump(), job_id)
         return status_of(job_id)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from pathlib import Path
 
 import typer
 
@@ -77,20 +78,34 @@ def register(app: typer.Typer) -> None:
                                              help="number of patches (default: chosen from the capture: "
                                                   "texels √2 finer than the camera's pixels on the object)"),
         timeout: float = typer.Option(3600, "--timeout", help="give up following the job after this (s)"),
+        replace: bool = typer.Option(False, "--replace", help="replace the BTF store already at --out (the "
+                                                              "old one stays until the new one is complete)"),
     ) -> None:
-        """Turn a capture and a scan into a BTF store, following the job with a progress bar."""
+        """Turn a capture and a scan into a BTF store, following the job with a progress bar.
+
+        The store is written beside --out (<out>.partial-<job>) and renamed to --out only when the job
+        succeeded; an existing store at --out is replaced only with --replace, a capture store never."""
+        import uuid
+
         from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
         from lightdome.models.jobs import JobRequest, PipelineParams
         from lightdome.pipeline import stages
+        from lightdome.stores.damage import DamagedStore
 
+        def absolute(path: str) -> str:  # workers do not share this shell's working directory
+            return path if "://" in path else str(Path(path).resolve())
+
+        capture, out = absolute(capture), absolute(out)
+        _check_out(capture, out, replace)
         if scan is None:
             scan = _scan_from_capture(capture, out)
+        scan = absolute(scan)
         p = json.loads(params) if params else {}
         if n_patches:
             p["n_patches"] = n_patches
         try:
-            req = JobRequest(capture=capture, scan=scan, out=out, params=PipelineParams(**p))
+            req = JobRequest(capture=capture, scan=scan, out=out, replace=replace, params=PipelineParams(**p))
         except Exception as exc:
             typer.echo(f"bad parameters: {exc}", err=True)
             raise typer.Exit(2) from exc
@@ -98,7 +113,7 @@ def register(app: typer.Typer) -> None:
 
         try:
             spec = sizing.resolve(req.model_dump())
-        except stages.JobInputError as exc:
+        except (stages.JobInputError, DamagedStore) as exc:
             typer.echo(f"job failed: {exc}", err=True)
             raise typer.Exit(1) from exc
         typer.echo(f"{spec['params']['n_patches']} patches of {spec['params']['patch_size']}² texels"
@@ -117,10 +132,13 @@ def register(app: typer.Typer) -> None:
                     if stage == "blocks":
                         done["blocks"] += 1
                     bar.update(t, description=stage, completed=percent_for(stage, done["blocks"], nb, "running"))
+                work_spec = stages.with_work_path(spec, f"eager-{uuid.uuid4().hex[:8]}")
                 try:
-                    rep = stages.run_inline(spec, cb)
-                except stages.JobInputError as exc:
-                    typer.echo(f"job failed: {exc}", err=True)
+                    rep = stages.run_inline(work_spec, cb)
+                except (stages.JobInputError, DamagedStore) as exc:
+                    bar.stop()
+                    typer.echo(f"job failed: {exc} (partial store {work_spec['work']} marked failed; "
+                               f"{out} untouched)", err=True)
                     raise typer.Exit(1) from exc
                 bar.update(t, description="done", completed=100)
             typer.echo(json.dumps(rep["images_per_patch"]))
@@ -185,6 +203,10 @@ def register(app: typer.Typer) -> None:
         redis: str | None = typer.Option(None, "--redis", help=_CONN_HELP),
         broker: str | None = typer.Option(None, "--broker", help="Celery broker URL"),
         prefix: str | None = typer.Option(None, "--prefix", help="queue / key prefix"),
+        data_root: str | None = typer.Option(None, "--data-root", help="accept only paths under this folder"),
+        objects_dir: str | None = typer.Option(None, "--objects-dir", help="a job's out must lie in this folder"),
+        captures_dir: str | None = typer.Option(None, "--captures-dir",
+                                                help="a job's out may never lie in this folder"),
     ) -> None:
         """Serve the job API (submit, list, status, cancel, retry, SSE events) over HTTP."""
         import uvicorn
@@ -194,19 +216,46 @@ def register(app: typer.Typer) -> None:
 
         setup_logging("pipeline")  # lightdome.* loggers as JSON lines on stderr
 
-        s = _settings(redis, broker, prefix).model_copy(update={"host": host, "port": port})
+        update = {"host": host, "port": port}
+        for key, value in (("data_root", data_root), ("objects_dir", objects_dir), ("captures_dir", captures_dir)):
+            if value:
+                update[key] = str(Path(value).resolve())
+        s = _settings(redis, broker, prefix).model_copy(update=update)
         uvicorn.run(create_app(s), host=host, port=port)
+
+
+def _check_out(capture: str, out: str, replace: bool) -> None:
+    """Exit 2 with one line when --out is a capture store, the capture itself, or an existing store
+    without --replace (nothing has been written yet)."""
+    from lightdome.pipeline.stages import is_capture_store
+
+    if "://" in out:
+        return
+    o = Path(out)
+    if "://" not in capture and (o == Path(capture) or o.is_relative_to(capture) or Path(capture).is_relative_to(o)):
+        typer.echo(f"--out {out} is, contains or lies inside the capture store", err=True)
+        raise typer.Exit(2)
+    if is_capture_store(o):
+        typer.echo(f"--out {out} is (or lies inside) a capture store; captures are never overwritten", err=True)
+        raise typer.Exit(2)
+    if o.exists() or o.is_symlink():
+        if not (o / "zarr.json").is_file():
+            typer.echo(f"--out {out} exists and is not a zarr store; it is never replaced", err=True)
+            raise typer.Exit(2)
+        if not replace:
+            typer.echo(f"--out {out} already holds a store; pass --replace to replace it (the old store "
+                       "stays until the new one is complete)", err=True)
+            raise typer.Exit(2)
 
 
 def _scan_from_capture(capture: str, out: str) -> str:
     """Write the capture's own range scan beside ``out`` (``<out>.scan.ply``) and return its path."""
-    from pathlib import Path
-
     from lightdome.pipeline import stages
+    from lightdome.stores.damage import DamagedStore
 
     try:
         data = stages.open_capture(capture).scan()
-    except stages.JobInputError as exc:
+    except (stages.JobInputError, DamagedStore) as exc:
         typer.echo(f"job failed: {exc}", err=True)
         raise typer.Exit(1) from exc
     if not data:

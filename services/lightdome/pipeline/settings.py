@@ -33,7 +33,15 @@ class PipelineSettings(ServiceSettings):
         description="Redis: an unacknowledged task (its worker died) is redelivered after this")
     task_time_limit_s: float = Field(1800, gt=0, description="hard time limit of one task")
     task_soft_time_limit_s: float = Field(1700, gt=0, description="soft time limit of one task")
-    data_root: str | None = Field(None, description="if set, the job API accepts only paths under it")
+    data_root: str | None = Field(default_factory=lambda: _env("LIGHTDOME_DATA_ROOT"),
+                                  description="if set, the job API accepts only paths under it "
+                                              "(LIGHTDOME_DATA_ROOT)")
+    objects_dir: str | None = Field(default_factory=lambda: _env("LIGHTDOME_JOBS_OBJECTS_DIR"),
+                                    description="if set, a job's out must lie inside it "
+                                                "(LIGHTDOME_JOBS_OBJECTS_DIR)")
+    captures_dir: str | None = Field(default_factory=lambda: _env("LIGHTDOME_JOBS_CAPTURES_DIR"),
+                                     description="if set, a job's out may not lie inside it "
+                                                 "(LIGHTDOME_JOBS_CAPTURES_DIR)")
 
     @property
     def queue(self) -> str:

@@ -116,7 +116,7 @@ def nominal_exposure_of(cap: CaptureStore) -> tuple[float, str]:
     rig_cam = (a.get("rig_config") or {}).get("camera") or {}
     if rig_cam.get("exposure_ms"):
         return float(rig_cam["exposure_ms"]), "rig_config camera exposure_ms"
-    exp = np.asarray(cap.group["exposure_ms"][...], np.float64)
+    exp = np.asarray(cap.read("exposure_ms"), np.float64)
     exp = exp[np.isfinite(exp) & (exp > 0)]
     return (float(np.median(exp)) if exp.size else 1.0), "median frame exposure_ms"
 
@@ -124,7 +124,7 @@ def nominal_exposure_of(cap: CaptureStore) -> tuple[float, str]:
 def frame_gains(cap: CaptureStore) -> np.ndarray:
     """(N,) exposure of each frame relative to the nominal exposure (1 where a frame has none recorded)."""
     nominal, _ = nominal_exposure_of(cap)
-    exp = np.asarray(cap.group["exposure_ms"][...], np.float64)
+    exp = np.asarray(cap.read("exposure_ms"), np.float64)
     return np.where(np.isfinite(exp) & (exp > 0), exp / nominal, 1.0)
 
 
@@ -169,8 +169,105 @@ def record(store: BTFStore, stage: str, t0: float, figures: dict) -> dict:
     return figures
 
 
+def partial_path(out: str, job_id: str) -> str:
+    """Where job ``job_id`` writes the store it will install at ``out``: beside it, named so that no
+    reader takes it for an object (``<out>.partial-<job>``; the render service lists ``*.zarr`` only).
+    Object-storage URLs are written in place (no atomic rename there)."""
+    if "://" in out:
+        return out
+    return f"{out.rstrip('/')}.partial-{job_id}"
+
+
+def with_work_path(spec: dict, job_id: str) -> dict:
+    """The spec every task of job ``job_id`` gets: the request plus ``job`` and ``work`` (the partial store)."""
+    return {**spec, "job": job_id, "work": partial_path(spec["out"], job_id)}
+
+
+def work_path(spec: dict) -> str:
+    """The store the stages write: the job's partial store (``spec["work"]``), else ``out`` itself
+    (``run_inline`` without a job id, tests)."""
+    return spec.get("work") or spec["out"]
+
+
 def open_out(spec: dict) -> BTFStore:
-    return BTFStore.open(spec["out"], mode="r+")
+    return BTFStore.open(work_path(spec), mode="r+")
+
+
+def is_capture_store(path: str | Path) -> bool:
+    """Whether ``path`` is (or lies inside) a zarr group with capture attributes."""
+    p = Path(path).resolve()
+    for q in (p, *p.parents):
+        meta = q / "zarr.json"
+        if meta.is_file():
+            try:
+                attrs = json.loads(meta.read_text()).get("attributes") or {}
+            except (OSError, ValueError, AttributeError):
+                continue
+            if "lightdome_capture_version" in attrs:
+                return True
+    return False
+
+
+def mark_work(spec: dict, status: str, reason: str | None = None) -> None:
+    """Best effort: set ``status`` (failed / cancelled) and ``reason`` on the job's own partial store, so
+    nobody takes it for a store being written. Never touches an installed store."""
+    work = work_path(spec)
+    if work == spec["out"] and "://" not in work:
+        return
+    try:
+        if "://" not in work and not (Path(work) / "zarr.json").is_file():
+            return
+        BTFStore.open(work, mode="r+").update_attrs(status=status, reason=reason)
+    except Exception:  # a store that cannot even be opened stays as it is; the job board has the error
+        pass
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    import ctypes
+    import os
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    rc = fn(at_fdcwd, os.fsencode(str(a)), at_fdcwd, os.fsencode(str(b)), rename_exchange)
+    return rc == 0
+
+
+def install(spec: dict) -> str:
+    """Put the finished partial store in place at ``out``: a plain rename where nothing is there; over an
+    existing store only with ``replace`` (an atomic exchange, then the old store is removed, so ``out``
+    always holds a complete store). Returns ``out``."""
+    import os
+    import shutil
+
+    work, out = work_path(spec), spec["out"]
+    if work == out:
+        return out
+    w, o = Path(work), Path(out)
+    if not o.exists() and not o.is_symlink():
+        os.rename(w, o)
+        return out
+    if not spec.get("replace"):
+        raise JobInputError(f"out {out!r} exists (written since the job was submitted) and the job was not "
+                            "submitted with replace: true; the new store is left at " + repr(work))
+    if is_capture_store(o) or not (o / "zarr.json").is_file():
+        raise JobInputError(f"out {out!r} is not a BTF store; it is never replaced")
+    if _exchange(w, o):
+        shutil.rmtree(w)  # now the old store
+        return out
+    old = Path(f"{out.rstrip('/')}.old-{spec.get('job', 'inline')}")
+    os.rename(o, old)
+    try:
+        os.rename(w, o)
+    except OSError:
+        os.rename(old, o)
+        raise
+    shutil.rmtree(old)
+    return out
 
 
 def n_blocks_of(params: dict) -> int:
@@ -207,7 +304,7 @@ def prepare(spec: dict, progress: Progress = _noop) -> dict:
         raise JobInputError(f"the scan is of scene {truth['scene_name']!r} but the capture is of "
                             f"{cap_scene!r}")
     params = spec["params"]
-    store = BTFStore.create(spec["out"], attrs={
+    store = BTFStore.create(work_path(spec), attrs={
         "camera": a["camera"], "lamp": a.get("lamp"), "capture": spec["capture"], "scan": spec["scan"],
         "capture_session": a.get("session"), "scene_name": cap_scene,
         "clamp": params["clamp"], "pca_tolerance": params["pca_tolerance"],
@@ -218,6 +315,7 @@ def prepare(spec: dict, progress: Progress = _noop) -> dict:
         "diffuse_models": list(btfmath.DIFFUSE_MODELS),
         "diffuse_formula": btfmath.COUPLED_FORMULA,
         "lobes": list(btfmath.LOBES), "lobe_formula": btfmath.LOBE_FORMULA,
+        "out": spec["out"], "job": spec.get("job"),
     })
     store.write_array("poses/measured", cap.measured_poses())
     # where the camera and the lamp were, in the object frame, for every sample: a reader of the store
@@ -292,7 +390,7 @@ def difference_sigma(cap: CaptureStore, n_frames: int = 4) -> np.ndarray:
     """Per-channel σ of (frame − plate): the plates' noise (:func:`plate_noise_sigma`) and that of a few
     frames spread over the capture, in quadrature (a plate may be an average, or noise-free)."""
     ok = cap.backgrounds_written()
-    plates = np.asarray(cap.group["backgrounds"][...])[ok]
+    plates = cap.read("backgrounds")[ok]
     idx = np.unique(np.linspace(0, cap.n_frames - 1, min(n_frames, cap.n_frames)).round().astype(int))
     frames = np.stack([cap.image(int(i)) for i in idx])
     return np.sqrt(plate_noise_sigma(plates) ** 2 + plate_noise_sigma(frames) ** 2)
@@ -1125,9 +1223,8 @@ def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 def _frames(cap: CaptureStore, batch: int = 12):
     """The capture's images in order, read a few at a time (zarr decodes a batch's chunks concurrently)."""
-    arr = cap.group["images"]
     for a in range(0, cap.n_frames, batch):
-        yield from np.asarray(arr[a:min(a + batch, cap.n_frames)])
+        yield from cap.read("images", slice(a, min(a + batch, cap.n_frames)))
 
 
 def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, params: dict):
@@ -1471,6 +1568,9 @@ def finalise(spec: dict, progress: Progress = _noop, extra_provenance: dict | No
     import warnings
 
     t0 = time.perf_counter()
+    done = _installed_by(spec)
+    if done is not None:  # a redelivered finalise: this job's store is already in place
+        return done
     store = open_out(spec)
     rep = quality_report(store)
     rep["timings_s"]["total"] = round(sum(v for k, v in rep["timings_s"].items() if v and k != "total"), 4)
@@ -1481,9 +1581,24 @@ def finalise(spec: dict, progress: Progress = _noop, extra_provenance: dict | No
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # zarr warns that consolidated metadata is not in the v3 spec yet
         store.consolidate()
-    progress("finalise", 1.0, "done")
     record(store, "finalise", t0, {})
+    install(spec)
+    progress("finalise", 1.0, "done")
     return rep
+
+
+def _installed_by(spec: dict) -> dict | None:
+    """The report of ``out`` when this job already installed it there (else None)."""
+    work, out = work_path(spec), spec["out"]
+    if work == out or not spec.get("job") or Path(work).exists() or not (Path(out) / "zarr.json").is_file():
+        return None
+    try:
+        st = BTFStore.open(out)
+    except Exception:
+        return None
+    if st.attrs.get("status") == "success" and st.provenance.get("job") == spec["job"]:
+        return st.quality
+    return None
 
 
 def mark_started(spec: dict, stage: str) -> None:
@@ -1502,12 +1617,17 @@ def run_inline(spec: dict, progress: Progress = _noop) -> dict:
     from . import sizing
 
     spec = sizing.resolve(spec)
-    for fn in SEQUENTIAL.values():
-        fn(spec, progress)
-    store = open_out(spec)
-    nb = int(store.attrs["n_blocks"])
-    for b in range(nb):
-        run_block(spec, b, progress)
-    mark_started(spec, "fill")
-    fill(spec, progress)
-    return finalise(spec, progress)
+    try:
+        for fn in SEQUENTIAL.values():
+            fn(spec, progress)
+        store = open_out(spec)
+        nb = int(store.attrs["n_blocks"])
+        for b in range(nb):
+            run_block(spec, b, progress)
+        mark_started(spec, "fill")
+        fill(spec, progress)
+        return finalise(spec, progress)
+    except BaseException as exc:  # the partial store says it will never be finished; out is untouched
+        mark_work(spec, "cancelled" if isinstance(exc, KeyboardInterrupt) else "failed",
+                  f"{type(exc).__name__}: {exc}")
+        raise

@@ -18,10 +18,12 @@ from lightdome.models.jobs import STAGES
 from lightdome.pipeline import stages
 from lightdome.pipeline.board import JobBoard, open_board
 from lightdome.pipeline.settings import PipelineSettings
+from lightdome.stores.damage import DamagedStore
 
 # transient: storage or network hiccups; anything else is a bug or bad input and fails the job
 TRANSIENT = (ConnectionError, TimeoutError, BlockingIOError, InterruptedError)
 MAX_RETRIES = 3
+REQUEST_KEYS = ("capture", "scan", "out", "replace", "params")  # JobRequest's fields: what the board records
 FILL_WAIT_RETRIES = 300  # × 2 s: how long fill waits for the last duplicate-counted block
 
 
@@ -73,28 +75,35 @@ def make_celery(settings: PipelineSettings) -> Celery:
     return app
 
 
-def _guarded(task, job_id: str, board_url: str, prefix: str, stage: str, fn):
-    """Run one stage for a job: cancellation, progress, failure bookkeeping, retries."""
+def _guarded(task, spec: dict, job_id: str, board_url: str, prefix: str, stage: str, fn):
+    """Run one stage for a job: cancellation, progress, failure bookkeeping, retries. A job that fails or
+    is cancelled marks its own partial store so (``stages.mark_work``); the store at ``out`` is untouched."""
     board = open_board(board_url, prefix)
     if board.is_cancelled(job_id):
+        stages.mark_work(spec, "cancelled", "the job was cancelled")
         raise Ignore()
+
+    def fail(message: str) -> None:
+        board.failed(job_id, message)
+        stages.mark_work(spec, "failed", message)
+
     try:
         return fn(board)
     except Retry:
         raise
-    except stages.JobInputError as exc:
-        board.failed(job_id, f"{stage}: {exc}")
+    except (stages.JobInputError, DamagedStore) as exc:
+        fail(f"{stage}: {exc}")
         raise Ignore() from exc
     except SoftTimeLimitExceeded as exc:
-        board.failed(job_id, f"{stage}: time limit exceeded")
+        fail(f"{stage}: time limit exceeded")
         raise Ignore() from exc
     except TRANSIENT as exc:
         if task.request.retries >= MAX_RETRIES:
-            board.failed(job_id, f"{stage}: {type(exc).__name__}: {exc} (after {MAX_RETRIES} retries)")
+            fail(f"{stage}: {type(exc).__name__}: {exc} (after {MAX_RETRIES} retries)")
             raise
         raise task.retry(exc=exc, countdown=1 + task.request.retries) from exc
     except Exception as exc:
-        board.failed(job_id, f"{stage}: {type(exc).__name__}: {exc}")
+        fail(f"{stage}: {type(exc).__name__}: {exc}")
         raise
 
 
@@ -131,7 +140,7 @@ def _register(app: Celery) -> None:
                 return {"stage": stage, "skipped": True}
             board.stage_started(job_id, stage)
             return stages.SEQUENTIAL[stage](spec, _progress(board, job_id))
-        return _guarded(self, job_id, board_url, prefix, stage, work)
+        return _guarded(self, spec, job_id, board_url, prefix, stage, work)
 
     @app.task(name="lightdome.pipeline.block", **opts)
     def block_task(self, spec: dict, job_id: str, board_url: str, prefix: str, block: int):
@@ -147,7 +156,7 @@ def _register(app: Celery) -> None:
             out = stages.run_block(spec, block)
             board.block_done(job_id, block)
             return {"block": block, "patches": out.get("patches", 0)}
-        return _guarded(self, job_id, board_url, prefix, "blocks", work)
+        return _guarded(self, spec, job_id, board_url, prefix, "blocks", work)
 
     @app.task(name="lightdome.pipeline.fill", **opts)
     def fill_task(self, _block_results, spec: dict, job_id: str, board_url: str, prefix: str):
@@ -160,7 +169,7 @@ def _register(app: Celery) -> None:
             board.stage_started(job_id, "fill")
             stages.mark_started(spec, "fill")
             return stages.fill(spec, _progress(board, job_id))
-        return _guarded(self, job_id, board_url, prefix, "fill", work)
+        return _guarded(self, spec, job_id, board_url, prefix, "fill", work)
 
     @app.task(name="lightdome.pipeline.finalise", **opts)
     def finalise_task(self, _fill_result, spec: dict, job_id: str, board_url: str, prefix: str):
@@ -169,7 +178,7 @@ def _register(app: Celery) -> None:
             rep = stages.finalise(spec, _progress(board, job_id), extra_provenance={"job": job_id})
             board.succeeded(job_id)
             return {"images_per_patch": rep["images_per_patch"]}
-        return _guarded(self, job_id, board_url, prefix, "finalise", work)
+        return _guarded(self, spec, job_id, board_url, prefix, "finalise", work)
 
 
 def job_canvas(app: Celery, spec: dict, job_id: str, board_url: str, prefix: str):
@@ -190,8 +199,12 @@ def submit(app: Celery, board: JobBoard, spec: dict, job_id: str | None = None) 
     settings: PipelineSettings = app.lightdome_settings
     spec = sizing.resolve(spec)  # the block count depends on the patch count: choose it now
     job_id = job_id or uuid.uuid4().hex[:12]
+    request = {k: spec[k] for k in REQUEST_KEYS if k in spec}
+    # every task writes the same partial store beside out (a retry too: it is named by the job id);
+    # finalise installs it at out, so out only ever holds a complete store
+    spec = stages.with_work_path(request, job_id)
     if board.get(job_id) is None:
-        board.create(job_id, spec, stages.n_blocks_of(spec["params"]))
+        board.create(job_id, request, stages.n_blocks_of(spec["params"]))
     canvas = job_canvas(app, spec, job_id, settings.board_url, settings.prefix)
     _send_with_queue_race_retry(canvas)
     return job_id

@@ -18,8 +18,9 @@ import numpy as np
 from lightdome.core import interp, shading
 from lightdome.core.deform import reference_bbox
 from lightdome.stores.btf import BTFStore, NotABTFStore
+from lightdome.stores.damage import DamagedStore
 
-__all__ = ["BTFData", "Coverage", "StoreCache", "NotABTFStore", "captured_directions", "coverage", "load_btf"]
+__all__ = ["BTFData", "Coverage", "StoreCache", "NotABTFStore", "DamagedStore", "REQUIRED_ARRAYS", "captured_directions", "coverage", "load_btf"]
 
 
 @dataclass
@@ -326,8 +327,8 @@ def load_btf(url: str | Path, name: str | None = None) -> BTFData:
     vertices = np.asarray(V, np.float64)
     faces = np.asarray(F, np.int64)
     layout = store.patch_layout if "patches/texel_inside" in g else {
-        n: np.asarray(g[f"patches/{n}"][...]) for n in ("texel_face", "texel_bary", "texel_position",
-                                                        "texel_normal", "frame")}
+        n: store._a(f"patches/{n}") for n in ("texel_face", "texel_bary", "texel_position",
+                                              "texel_normal", "frame")}
     texel_face = np.asarray(layout["texel_face"], np.int64)
     texel_bary = np.asarray(layout["texel_bary"], np.float64)
     texel_ok = texel_face >= 0  # texels outside the patch proper (texel_inside False) still carry data
@@ -347,32 +348,43 @@ def load_btf(url: str | Path, name: str | None = None) -> BTFData:
     tb = texel_bary.reshape(P, -1, 3)[np.arange(P), near]
     tf = np.where(tf >= 0, tf, 0)
     if "mesh/face_patch" in g:
-        face_patch = np.asarray(g["mesh/face_patch"][...], np.int64)
+        face_patch = np.asarray(store._a("mesh/face_patch"), np.int64)
     else:
         face_patch = _face_patch_from_texels(texel_face, texel_ok, len(faces), centre, vertices, faces)
     face_patch = np.where(face_patch >= 0, face_patch, 0)
     ph = store.phong
     kd = np.array(ph["kd"], np.float32)
     ks = np.array(ph["ks"], np.float32)
-    mean = np.array(g["pca/mean"][...], np.float32)
-    basis = np.array(g["pca/basis"][...], np.float32)
+    mean = np.array(store._a("pca/mean"), np.float32)
+    basis = np.array(store._a("pca/basis"), np.float32)
     fill_unseen_texels(texel_ok, [kd, ks, mean, basis])
     return BTFData(
         name=name or Path(str(url)).name.removesuffix(".zarr"), url=str(url), attrs=a,
         vertices=vertices, faces=faces, face_patch=face_patch, texel_face=texel_face, texel_bary=texel_bary,
         texel_ok=texel_ok, texel_normal=np.asarray(layout["texel_normal"], np.float64), frame=frame, centre=centre, centre_face=tf, centre_bary=tb,
         kd=kd, ks=ks, p_exp=np.asarray(ph["p"], np.float64), diffuse=ph["diffuse"], lobe=ph["lobe"], mean=mean, basis=basis,
-        rank=np.asarray(g["pca/rank"][...], np.int64), coeffs=np.asarray(g["pca/coeffs"][...], np.float32),
+        rank=np.asarray(store._a("pca/rank"), np.int64), coeffs=np.asarray(store._a("pca/coeffs"), np.float32),
         valid=np.asarray(store.valid, bool), dirs=np.asarray(store.dirs, np.float64))
 
 
+# what a renderer reads from a finished store (docs/stores.md); a store without one of them is damaged
+REQUIRED_ARRAYS = ("mesh/vertices", "mesh/faces", "patches/texel_face", "patches/texel_bary",
+                   "patches/texel_position", "patches/texel_normal", "patches/frame", "phong/kd", "phong/ks",
+                   "phong/p", "pca/mean", "pca/basis", "pca/rank", "pca/coeffs", "samples/valid", "samples/dirs")
+
+
 class StoreCache:
-    """Object id → loaded :class:`BTFData`, opened once per process (thread-safe)."""
+    """Object id → loaded :class:`BTFData`, opened once per process (thread-safe).
+
+    A store that cannot be read (garbage ``zarr.json``, a required array missing, a chunk that does not
+    decode) raises :class:`DamagedStore` naming the store and the array; the damage found is remembered
+    for that version of the store's ``zarr.json`` (:meth:`damage`), so the listing reports it."""
 
     def __init__(self, stores_dir: str | Path):
         self.root = Path(stores_dir)
         self._data: dict[str, tuple[float, BTFData]] = {}
         self._attrs: dict[str, tuple[tuple[int, int], dict]] = {}
+        self._damage: dict[str, tuple[tuple[int, int], str]] = {}
         self._lock = threading.Lock()
 
     def path(self, object_id: str) -> Path:
@@ -384,27 +396,56 @@ class StoreCache:
         return sorted(p.name.removesuffix(".zarr") for p in self.root.glob("*.zarr")
                       if (p / "zarr.json").exists())
 
+    def _key(self, object_id: str) -> tuple[int, int]:
+        st = (self.path(object_id) / "zarr.json").stat()  # FileNotFoundError: unknown object
+        return (st.st_mtime_ns, st.st_size)
+
+    def _remember(self, object_id: str, key: tuple[int, int], exc: DamagedStore) -> None:
+        with self._lock:
+            self._damage[object_id] = (key, str(exc))
+
+    def damage(self, object_id: str) -> str | None:
+        """Why the store is damaged (as found so far for its current ``zarr.json``), or None."""
+        try:
+            key = self._key(object_id)
+        except FileNotFoundError:
+            return None
+        with self._lock:
+            hit = self._damage.get(object_id)
+        return hit[1] if hit is not None and hit[0] == key else None
+
     def attrs(self, object_id: str) -> dict:
         """The store's attributes, re-read only when its ``zarr.json`` changes (every render checks the
-        status; opening the store each time cost a few milliseconds). Raises FileNotFoundError or
-        NotABTFStore."""
+        status; opening the store each time cost a few milliseconds). Raises FileNotFoundError,
+        NotABTFStore or DamagedStore (garbage zarr.json; a finished store without a required array)."""
         path = self.path(object_id)
-        st = (path / "zarr.json").stat()  # FileNotFoundError: unknown object
-        key = (st.st_mtime_ns, st.st_size)
+        key = self._key(object_id)
         with self._lock:
             hit = self._attrs.get(object_id)
             if hit is not None and hit[0] == key:
                 return hit[1]
-        attrs = BTFStore.open(str(path)).attrs
+        try:
+            store = BTFStore.open(str(path))
+            attrs = store.attrs
+            if attrs.get("status") in (None, "success"):
+                missing = [n for n in REQUIRED_ARRAYS if n not in store.group]
+                if missing:
+                    raise DamagedStore(f"{path.name}: array {missing[0]!r} is missing"
+                                       + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""),
+                                       store=path.name, array=missing[0])
+        except DamagedStore as exc:
+            self._remember(object_id, key, exc)
+            raise
         with self._lock:
             self._attrs[object_id] = (key, attrs)
         return attrs
 
     def get(self, object_id: str) -> BTFData:
-        """Loaded store; raises FileNotFoundError (unknown id) or NotABTFStore."""
+        """Loaded store; raises FileNotFoundError (unknown id), NotABTFStore or DamagedStore."""
         path = self.path(object_id)
         if not (path / "zarr.json").exists():
             raise FileNotFoundError(object_id)
+        key = self._key(object_id)
         mtime = (path / "zarr.json").stat().st_mtime
         with self._lock:
             hit = self._data.get(object_id)
@@ -414,8 +455,15 @@ class StoreCache:
             data = load_btf(path, object_id)  # outside the lock: loading takes a while
         except NotABTFStore:
             raise
-        except (KeyError, ValueError, IndexError) as exc:  # arrays missing or half written
-            raise NotABTFStore(f"{object_id}: incomplete BTF store ({exc})") from exc
+        except DamagedStore as exc:
+            exc = DamagedStore(f"{path.name}: {str(exc).removeprefix(str(path)).lstrip(': ')}",
+                               store=path.name, array=exc.array, chunk=exc.chunk)
+            self._remember(object_id, key, exc)
+            raise exc from None
+        except Exception as exc:  # anything else a broken store can raise: still say which store
+            exc = DamagedStore(f"{path.name}: cannot be loaded ({type(exc).__name__}: {exc})", store=path.name)
+            self._remember(object_id, key, exc)
+            raise exc from None
         with self._lock:
             self._data[object_id] = (mtime, data)
         return data

@@ -34,7 +34,7 @@ from lightdome.common.settings import ServiceSettings
 from lightdome.models.render_request import RenderRequest
 
 from . import output
-from .btfdata import NotABTFStore, StoreCache, coverage
+from .btfdata import DamagedStore, NotABTFStore, StoreCache, coverage
 from .engine import RenderInputError, render
 from .raster import shared_rasterizer
 
@@ -61,7 +61,9 @@ class ObjectSummary(BaseModel):
     patch_size: int | None = None
     n_samples: int | None = None
     max_rank: int | None = None
-    status: str | None = None
+    status: str | None = Field(None, description="the store's status (success, running…), or 'damaged' "
+                                                 "when it cannot be read (reason says what)")
+    reason: str | None = Field(None, description="why a damaged store cannot be read: the store and array")
     scene_name: str | None = None
     quality: dict = Field(default_factory=dict)
 
@@ -171,6 +173,8 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
                                      "directory)") from exc
         except NotABTFStore as exc:
             raise HTTPException(404, f"{object_id!r} is not a BTF store: {exc}") from exc
+        except DamagedStore as exc:
+            raise HTTPException(409, f"object {object_id!r} is damaged: {exc}") from exc
 
     @app.get("/healthz", response_model=Health)
     def healthz() -> Health:
@@ -182,9 +186,20 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
         out = []
         for oid in cache.list_ids():
             try:
-                out.append(ObjectSummary(**_summary_from_attrs(oid, _open_attrs(oid))))
-            except HTTPException:
+                attrs = cache.attrs(oid)
+            except (FileNotFoundError, NotABTFStore):
+                continue  # gone since the listing, or not a BTF store at all
+            except DamagedStore as exc:  # one broken store never breaks the listing
+                out.append(ObjectSummary(id=oid, status="damaged", reason=str(exc)))
                 continue
+            except Exception as exc:
+                out.append(ObjectSummary(id=oid, status="damaged", reason=f"{oid}.zarr: {type(exc).__name__}: {exc}"))
+                continue
+            summary = ObjectSummary(**_summary_from_attrs(oid, attrs))
+            damage = cache.damage(oid)
+            if damage:
+                summary.status, summary.reason = "damaged", damage
+            out.append(summary)
         return ObjectList(objects=out)
 
     @app.get("/v1/objects/{object_id}", response_model=ObjectDetail)
@@ -197,7 +212,8 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
               responses={200: {"content": {m: {} for m in output.FORMATS.values()},
                                "description": "the rendered image"},
                          404: {"description": "unknown object"}, 422: {"description": "invalid request"},
-                         409: {"description": "the store is still being written (status not success)"},
+                         409: {"description": "the store is still being written (status not success) or "
+                                               "is damaged (the detail names the store and the array)"},
                          503: {"description": "overloaded; retry after Retry-After seconds"}})
     def render_object(object_id: str, body: RenderRequest, request: Request,
                       format: str | None = Query(None, description="png (default), exr or npy"),
@@ -228,6 +244,8 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
                     raise HTTPException(404, f"unknown object {oid!r}") from exc
                 except NotABTFStore as exc:
                     raise HTTPException(404, f"{oid!r} is not a BTF store: {exc}") from exc
+                except DamagedStore as exc:
+                    raise HTTPException(409, f"object {oid!r} is damaged: {exc}") from exc
                 try:
                     result = render(data, body, rasterizer)
                 except RenderInputError as exc:

@@ -20,7 +20,9 @@ import zarr
 from lightdome.core.btf import half_vector_terms, texel_phong_factors
 from lightdome.core.btf import reconstruct as _reconstruct
 from lightdome.core.conventions import normalize
+from lightdome.stores import damage
 from lightdome.stores.capture import software_versions
+from lightdome.stores.damage import DamagedStore  # noqa: F401 (re-exported)
 
 BTF_VERSION = 1
 PHONG_FORMULA = ("I = kd*max(n.l,0)*D + ks*max(r.v,0)^p + mean + sum_k coeffs[p,m,k]*basis[p,k]; "
@@ -60,9 +62,10 @@ class BTFStore:
 
     @classmethod
     def open(cls, url: str, mode: str = "r") -> BTFStore:
-        """Open an existing store (read-only by default)."""
+        """Open an existing store (read-only by default); :class:`DamagedStore` for a garbage
+        ``zarr.json``, :class:`NotABTFStore` where there is no group or it is not a BTF store."""
         try:
-            g = zarr.open_group(url, mode=mode, zarr_format=3)
+            g = damage.open_group(url, mode, "BTF")
         except (FileNotFoundError, zarr.errors.GroupNotFoundError) as exc:
             raise NotABTFStore(f"{url}: no zarr group there") from exc
         if "lightdome_btf_version" not in g.attrs:
@@ -138,8 +141,9 @@ class BTFStore:
     def attrs(self) -> dict:
         return dict(self.group.attrs)
 
-    def _a(self, name: str) -> np.ndarray:
-        return np.asarray(self.group[name][...])
+    def _a(self, name: str, sel=Ellipsis) -> np.ndarray:
+        """``name[sel]``; :class:`DamagedStore` naming the array (and chunk) if it cannot be read."""
+        return damage.read(self.group, name, self.url or "BTF store", sel)
 
     def has(self, name: str) -> bool:
         return name in self.group

@@ -13,6 +13,8 @@ import numpy as np
 import zarr
 
 from lightdome.core.conventions import EULER_CONVENTION, LAMBDA_CONVENTION
+from lightdome.stores import damage
+from lightdome.stores.damage import DamagedStore  # noqa: F401 (re-exported)
 
 CAPTURE_VERSION = 1
 
@@ -39,6 +41,7 @@ class FrameAlreadyWritten(RuntimeError):
 @dataclass
 class CaptureStore:
     group: zarr.Group
+    url: str = ""
 
     # ---- creation / opening -------------------------------------------------------------------------
     @classmethod
@@ -62,22 +65,27 @@ class CaptureStore:
                 "status": "running", "reason": None}
         base.update(attrs)
         g.attrs.update(base)
-        return cls(g)
+        return cls(g, url)
 
     @classmethod
     def open(cls, url: str, mode: str = "r+") -> CaptureStore:
-        g = zarr.open_group(url, mode=mode, zarr_format=3)
+        """Open a capture store; ``DamagedStore`` (a ValueError) for a garbage ``zarr.json``."""
+        g = damage.open_group(url, mode, "capture")
         if "lightdome_capture_version" not in g.attrs:
             raise ValueError(f"{url} is not a lightdome capture store")
-        return cls(g)
+        return cls(g, url)
+
+    def read(self, name: str, sel=Ellipsis) -> np.ndarray:
+        """``name[sel]``; :class:`DamagedStore` naming the array (and chunk) if it cannot be read."""
+        return damage.read(self.group, name, f"capture {self.url or '?'}", sel)
 
     # ---- frames -------------------------------------------------------------------------------------
     @property
     def n_frames(self) -> int:
-        return self.group["images"].shape[0]
+        return damage.array(self.group, "images", f"capture {self.url or '?'}").shape[0]
 
     def written_mask(self) -> np.ndarray:
-        return np.asarray(self.group["written"][:], dtype=bool)
+        return np.asarray(self.read("written"), dtype=bool)
 
     def next_unwritten(self) -> int | None:
         idx = np.flatnonzero(~self.written_mask())
@@ -99,7 +107,7 @@ class CaptureStore:
         self.group["backgrounds_lambda"][j] = lambda_deg
 
     def backgrounds_written(self) -> np.ndarray:
-        return np.isfinite(np.asarray(self.group["backgrounds_lambda"][:]))
+        return np.isfinite(np.asarray(self.read("backgrounds_lambda")))
 
     def set_status(self, status: str, reason: str | None = None) -> None:
         self.group.attrs.update({"status": status, "reason": reason})
@@ -110,22 +118,22 @@ class CaptureStore:
         return dict(self.group.attrs)
 
     def image(self, i: int) -> np.ndarray:
-        return np.asarray(self.group["images"][i])
+        return self.read("images", i)
 
     def measured_poses(self) -> np.ndarray:
-        return np.asarray(self.group["poses/measured"][:])
+        return self.read("poses/measured")
 
     def commanded_poses(self) -> np.ndarray:
-        return np.asarray(self.group["poses/commanded"][:])
+        return self.read("poses/commanded")
 
     def background_for(self, lambda_deg: float) -> np.ndarray:
-        lam = np.asarray(self.group["backgrounds_lambda"][:])
+        lam = self.read("backgrounds_lambda")
         ok = np.isfinite(lam)
         if not ok.any():
             raise ValueError("the capture has no background plates")
         diffs = np.abs((lam - lambda_deg + 180.0) % 360.0 - 180.0)
         diffs[~ok] = np.inf
-        return np.asarray(self.group["backgrounds"][int(np.argmin(diffs))])
+        return self.read("backgrounds", int(np.argmin(diffs)))
 
     # ---- range scan -------------------------------------------------------------------------------------
     def write_scan(self, ply: bytes) -> None:
@@ -142,4 +150,4 @@ class CaptureStore:
         """The range scan PLY bytes, or None when the session took no scan."""
         if "scan_ply" not in self.group:
             return None
-        return np.asarray(self.group["scan_ply"][:], dtype=np.uint8).tobytes()
+        return np.asarray(self.read("scan_ply"), dtype=np.uint8).tobytes()

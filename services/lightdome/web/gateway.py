@@ -59,6 +59,8 @@ class ProcessRequest(BaseModel):
     session: str = Field(..., description="capture session name (as the rig service knows it)")
     object: str | None = Field(None, description="object name; default: the session name")
     params: dict | None = Field(None, description="pipeline parameters (PipelineParams); default: defaults")
+    replace: bool = Field(False, description="replace the object's existing BTF store (409 without it); the "
+                                             "old store stays until the new one is complete")
 
 
 class BackendHealth(BaseModel):
@@ -182,18 +184,22 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
                              backends={k: v is not None for k, v in settings.backend_urls().items()},
                              truth_available=settings.mode == "sim")
 
-    @app.get("/api/auth/check", tags=["dashboard"])
-    async def auth_check(request: Request):
-        """200 when the bearer token is right (or none is needed), 401 otherwise. Used by the prompt."""
+    def _check_token(request: Request) -> None:
+        """HTTPException 401 unless the bearer token is right (or none is needed)."""
         if settings.token is None:
-            return {"ok": True, "token_required": False}
+            return
         auth = request.headers.get("authorization", "")
         scheme, _, cred = auth.partition(" ")
         if scheme.lower() != "bearer" or not cred:
             raise HTTPException(401, "this action needs a bearer token", headers={"WWW-Authenticate": "Bearer"})
         if not secrets.compare_digest(cred.encode(), settings.token.encode()):
             raise HTTPException(401, "wrong token", headers={"WWW-Authenticate": "Bearer"})
-        return {"ok": True, "token_required": True}
+
+    @app.get("/api/auth/check", tags=["dashboard"])
+    async def auth_check(request: Request):
+        """200 when the bearer token is right (or none is needed), 401 otherwise. Used by the prompt."""
+        _check_token(request)
+        return {"ok": True, "token_required": settings.token is not None}
 
     # ----------------------------------------------------------------- ground truth (sim mode)
     @app.post("/api/truth", tags=["dashboard"], response_class=Response,
@@ -227,7 +233,12 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
     @app.post("/api/process", tags=["dashboard"])
     async def process(request: Request):
         """Submit a processing job for a capture session: the gateway knows where stores live, so the
-        dashboard names only the session and the object. Needs the token (forwarded to the job API)."""
+        dashboard names only the session and the object. Needs the token (forwarded to the job API).
+
+        Nothing is written before the token, the body, the session and the object are checked: the scan
+        files are written only when no job is writing that object and, where the object exists, only with
+        ``replace``; if the job API then refuses the job, the object's earlier scan files are put back."""
+        _check_token(request)
         try:
             body = ProcessRequest.model_validate_json(await request.body())
             validate_name(body.session, "session name")
@@ -256,21 +267,45 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
                                f"{' (' + str(info.get('exit_status')) + ')' if info.get('exit_status') else ''}; "
                                "only a session that finished with success can be processed")
         objects_dir = Path(settings.objects_dir)
+        out = objects_dir / f"{obj}.zarr"
+        if (out.exists() or out.is_symlink()) and not body.replace:
+            return _error(409, f"object {obj!r} already exists; process with replace to replace it (the old "
+                               "store stays until the new one is complete)")
+        try:
+            jl = await client.get(f"{urls['jobs']}/v1/jobs")
+            jobs = jl.json().get("jobs", []) if jl.status_code == 200 else None
+        except (httpx.HTTPError, ValueError) as exc:
+            return _error(502, f"the job API is not reachable: {exc!r}", "jobs")
+        if jobs is None:
+            return _error(502, f"the job API answered {jl.status_code} to the job list", "jobs")
+        for j in jobs:
+            if j.get("state") not in ("succeeded", "failed", "cancelled") and \
+                    str(Path((j.get("request") or {}).get("out", "")).resolve()) == str(out.resolve()):
+                return _error(409, f"job {j.get('id')} ({j.get('state')}) is writing object {obj!r}; wait "
+                                   "for it or cancel it first")
         scan_path = objects_dir / f"{obj}.scan.ply"
+        truth_path = scan_path.with_suffix(".truth.json")
+        kept = await asyncio.to_thread(_set_aside, [scan_path, truth_path])
         try:
             has_scan = await asyncio.to_thread(extract_scan, info["store"], scan_path)
         except Exception as exc:  # the store is unreadable from here: say so, not 500
+            await asyncio.to_thread(_put_back, kept)
             return _error(502, f"cannot read the capture store {info['store']!r} of session "
                                f"{body.session!r} from the gateway: {exc}")
         if not has_scan:
+            await asyncio.to_thread(_put_back, kept)
             return _error(409, f"session {body.session!r} has no range scan in its capture store")
         if settings.mode == "sim" and settings.dome_url:
             await _write_scan_truth(client, settings.dome_url, scan_path)
-        job = job_request_for(info, str(objects_dir / f"{obj}.zarr"), str(scan_path), body.params)
+        job = job_request_for(info, str(out), str(scan_path), body.params)
+        if body.replace:
+            job["replace"] = True
         try:
             jr = await client.post(f"{urls['jobs']}/v1/jobs", json=job, headers=auth)
         except httpx.HTTPError as exc:
+            await asyncio.to_thread(_put_back, kept)
             return _error(502, f"the job API is not reachable: {exc!r}", "jobs")
+        await asyncio.to_thread(_put_back if jr.status_code >= 300 else _drop, kept)
         return Response(jr.content, status_code=jr.status_code,
                         media_type=jr.headers.get("content-type", "application/json"))
 
@@ -391,6 +426,34 @@ async def _write_scan_truth(client: httpx.AsyncClient, dome_url: str, scan_path:
             log.warning("no scan truth from the dome", extra={"fields": {"status": r.status_code}})
     except httpx.HTTPError as exc:
         log.warning("no scan truth from the dome", extra={"fields": {"error": repr(exc)}})
+
+
+def _set_aside(paths: list[Path]) -> list[tuple[Path, Path | None]]:
+    """Move existing files out of the way (``<name>.prev``) before new ones are written."""
+    kept = []
+    for p in paths:
+        backup = p.with_name(p.name + ".prev")
+        if p.exists():
+            p.replace(backup)
+            kept.append((p, backup))
+        else:
+            kept.append((p, None))
+    return kept
+
+
+def _put_back(kept: list[tuple[Path, Path | None]]) -> None:
+    """Undo :func:`_set_aside`: the files written since go, the earlier ones come back."""
+    for p, backup in kept:
+        if backup is not None:
+            backup.replace(p)
+        else:
+            p.unlink(missing_ok=True)
+
+
+def _drop(kept: list[tuple[Path, Path | None]]) -> None:
+    for _, backup in kept:
+        if backup is not None:
+            backup.unlink(missing_ok=True)
 
 
 def extract_scan(store_url: str, ply_path: Path) -> bool:

@@ -136,7 +136,9 @@ def rig_args(opts: StackOptions, config: Path) -> list[str]:
 
 
 def jobs_args(opts: StackOptions) -> list[str]:
-    return ["jobs-api", "--host", opts.host, "--port", str(opts.jobs_port)]
+    return ["jobs-api", "--host", opts.host, "--port", str(opts.jobs_port),
+            "--data-root", str(opts.data_dir.resolve()), "--objects-dir", str(opts.objects_dir.resolve()),
+            "--captures-dir", str(opts.captures_dir.resolve())]
 
 
 def worker_args(opts: StackOptions, index: int) -> list[str]:
