@@ -265,3 +265,42 @@ def test_coverage_header_without_captured_positions(client):
     body["camera"]["up"] = [0.0, 0.0, -1.0]
     cov = _coverage(client.post("/v1/objects/cyl/renders", json=body).headers["x-lightdome-coverage"])
     assert float(cov["view"]) > 80.0 and cov["outside"] == "true"
+
+
+def _truncate_first_chunk(store, array: str) -> str:
+    """Cut the first chunk file of ``array`` in half; returns its path inside the store."""
+    chunk = sorted(p for p in (store / array / "c").rglob("*") if p.is_file())[0]
+    data = chunk.read_bytes()
+    chunk.write_bytes(data[: len(data) // 2])
+    return str(chunk.relative_to(store))
+
+
+def test_damaged_stores_are_named_in_the_listing_and_never_500(stores_dir, tmp_path):
+    """Issue 16: a garbage zarr.json, a missing array or a truncated chunk in one store is reported by name
+    (status "damaged", reason) beside the good ones; rendering it is a 409 naming store and array."""
+    import shutil
+
+    for name in ("good", "garbage", "noarray", "truncated"):
+        shutil.copytree(stores_dir / "cyl.zarr", tmp_path / f"{name}.zarr")
+    (tmp_path / "garbage.zarr" / "zarr.json").write_text("{ not json")
+    shutil.rmtree(tmp_path / "noarray.zarr" / "phong" / "kd")
+    chunk = _truncate_first_chunk(tmp_path / "truncated.zarr", "pca/basis")
+    with TestClient(create_app(RenderSettings(stores_dir=str(tmp_path))), raise_server_exceptions=False) as c:
+        r = c.get("/v1/objects")
+        assert r.status_code == 200, r.text
+        objs = {o["id"]: o for o in r.json()["objects"]}
+        assert set(objs) == {"good", "garbage", "noarray", "truncated"}
+        assert objs["good"]["status"] == "success" and objs["good"]["reason"] is None
+        assert objs["garbage"]["status"] == "damaged" and "zarr.json" in objs["garbage"]["reason"]
+        assert objs["noarray"]["status"] == "damaged" and "'phong/kd' is missing" in objs["noarray"]["reason"]
+        assert objs["truncated"]["status"] == "success"  # not known before anyone reads the chunk
+        assert c.post("/v1/objects/good/renders", json=BODY).status_code == 200
+        for oid, words in (("garbage", "zarr.json"), ("noarray", "phong/kd"), ("truncated", "pca/basis")):
+            r = c.post(f"/v1/objects/{oid}/renders", json=BODY)
+            assert r.status_code == 409, (oid, r.status_code, r.text)
+            assert f"{oid}.zarr" in r.json()["detail"] and words in r.json()["detail"], r.text
+        assert chunk.replace("/c/", "/c/") in c.post("/v1/objects/truncated/renders", json=BODY).json()["detail"]
+        # once found, the truncated chunk is in the listing too
+        objs = {o["id"]: o for o in c.get("/v1/objects").json()["objects"]}
+        assert objs["truncated"]["status"] == "damaged" and "pca/basis" in objs["truncated"]["reason"]
+        assert c.get("/v1/objects/garbage").status_code == 409
