@@ -47,11 +47,11 @@ def _check_paths(req: JobRequest, settings: PipelineSettings) -> None:
     if "://" in req.out:
         return
     out = Path(req.out).resolve()
-    if settings.objects_dir and not (_inside(out, settings.objects_dir) and out != Path(settings.objects_dir).resolve()):
-        raise HTTPException(400, f"out {req.out!r} is outside the objects folder {settings.objects_dir!r}")
     if settings.captures_dir and _inside(out, settings.captures_dir):
         raise HTTPException(400, f"out {req.out!r} lies in the captures folder {settings.captures_dir!r}; "
                                  "a job never writes there")
+    if settings.objects_dir and not (_inside(out, settings.objects_dir) and out != Path(settings.objects_dir).resolve()):
+        raise HTTPException(400, f"out {req.out!r} is outside the objects folder {settings.objects_dir!r}")
     if "://" not in req.capture:
         cap = Path(req.capture).resolve()
         if out == cap or out.is_relative_to(cap) or cap.is_relative_to(out):

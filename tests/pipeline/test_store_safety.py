@@ -1,0 +1,174 @@
+"""Issue 16, "nothing lost": a request never destroys a store. Jobs write ``<out>.partial-<job>`` and
+install it only on success; replacing needs ``replace: true``; a capture is never an out; failed and
+cancelled jobs leave the earlier store as it was; a damaged capture fails with one line naming it."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from lightdome.pipeline import stages
+from lightdome.pipeline.settings import PipelineSettings
+from lightdome.render.btfdata import StoreCache
+from lightdome.stores.btf import BTFStore
+from lightdome.stores.damage import DamagedStore
+from tests.conftest import REPO, wait_for
+from tests.pipeline.conftest import SMALL
+
+
+def _digest(path) -> str:
+    h = hashlib.sha256()
+    for root, _, files in sorted(os.walk(path)):
+        for f in sorted(files):
+            h.update(f.encode())
+            h.update(Path(root, f).read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture
+def data(synth_capture, inline_store, tmp_path):
+    """A data folder as `lightdome up` lays it out: captures/cap.zarr, objects/good.zarr (finished),
+    objects/scan.ply."""
+    root = tmp_path / "data"
+    (root / "captures").mkdir(parents=True)
+    (root / "objects").mkdir()
+    shutil.copytree(synth_capture["capture"], root / "captures" / "cap.zarr")
+    shutil.copytree(inline_store, root / "objects" / "good.zarr")
+    shutil.copy(synth_capture["scan"], root / "objects" / "scan.ply")
+    return root
+
+
+def _api(data, redis_url, key_prefix):
+    from lightdome.pipeline.api import create_app
+
+    settings = PipelineSettings(redis_url=redis_url, prefix=key_prefix, token="t", data_root=str(data),
+                                objects_dir=str(data / "objects"), captures_dir=str(data / "captures"))
+    return TestClient(create_app(settings)), {"Authorization": "Bearer t"}
+
+
+def _clean(redis_url, key_prefix):
+    import redis
+
+    r = redis.Redis.from_url(redis_url)
+    keys = list(r.scan_iter(f"{key_prefix}*"))
+    if keys:
+        r.delete(*keys)
+
+
+def test_job_api_refuses_every_out_that_would_destroy_a_store(data, redis_url, key_prefix):
+    client, auth = _api(data, redis_url, key_prefix)
+    cap, good = data / "captures" / "cap.zarr", data / "objects" / "good.zarr"
+    shutil.copytree(cap, data / "objects" / "other-capture.zarr")  # a capture that sits among the objects
+    before = {p: _digest(p) for p in (cap, good, data / "objects" / "other-capture.zarr")}
+    body = {"capture": str(cap), "scan": str(data / "objects" / "scan.ply"), "params": SMALL}
+    try:
+        for out, code, words in (
+                ("new.zarr", 400, "relative path"),
+                (str(data.parent / "elsewhere.zarr"), 400, "outside the data root"),
+                (str(data / "loose.zarr"), 400, "outside the objects folder"),
+                (str(cap), 400, "captures folder"),
+                (str(data / "captures" / "x.zarr"), 400, "captures folder"),
+                (str(data / "objects" / "other-capture.zarr"), 400, "capture store"),
+                (str(good / "inner.zarr"), 400, "inside the zarr store"),
+                (str(good), 409, "replace"),
+        ):
+            for replace in ((False, True) if code == 400 else (False,)):
+                r = client.post("/v1/jobs", json={**body, "out": out, "replace": replace}, headers=auth)
+                assert r.status_code == code and words in r.json()["detail"], (out, replace, r.text)
+        r = client.post("/v1/jobs", json={**body, "out": str(good), "replace": True}, headers=auth)
+        assert r.status_code == 202, r.text  # no worker: it stays queued
+        job = r.json()
+        assert job["request"]["replace"] is True
+        r = client.post("/v1/jobs", json={**body, "out": str(good), "replace": True}, headers=auth)
+        assert r.status_code == 409 and job["id"] in r.json()["detail"]  # one job per object at a time
+        assert client.post(f"/v1/jobs/{job['id']}/cancel", headers=auth).json()["state"] == "cancelled"
+        assert {p: _digest(p) for p in before} == before
+        assert BTFStore.open(str(good)).attrs["status"] == "success"
+        assert StoreCache(data / "objects").list_ids() == ["good", "other-capture"]
+    finally:
+        _clean(redis_url, key_prefix)
+
+
+@pytest.mark.slow
+def test_replacing_a_store_keeps_the_old_one_until_the_new_one_is_complete(data, workers, redis_url,
+                                                                          key_prefix):
+    client, auth = _api(data, redis_url, key_prefix)
+    good = data / "objects" / "good.zarr"
+    before = _digest(good)
+    body = {"capture": str(data / "captures" / "cap.zarr"), "scan": str(data / "objects" / "scan.ply"),
+            "out": str(good), "replace": True, "params": {**SMALL, "fault_delay_s": 1.0}}
+    workers(1)
+    try:
+        job = client.post("/v1/jobs", json=body, headers=auth).json()
+        partial = Path(f"{good}.partial-{job['id']}")
+        wait_for(lambda: client.get(f"/v1/jobs/{job['id']}").json()["blocks_done"] >= 1, 120, what="a block")
+        assert _digest(good) == before and partial.is_dir()  # the job writes beside the object
+        assert StoreCache(data / "objects").list_ids() == ["good"]  # the partial store is no object
+        assert client.post(f"/v1/jobs/{job['id']}/cancel", headers=auth).status_code == 200
+        assert BTFStore.open(str(partial)).attrs["status"] == "cancelled"
+        assert _digest(good) == before and BTFStore.open(str(good)).attrs["status"] == "success"
+        # the retry goes on in the same partial store and installs it when it succeeds
+        assert client.post(f"/v1/jobs/{job['id']}/retry", headers=auth).status_code == 202
+        wait_for(lambda: client.get(f"/v1/jobs/{job['id']}").json()["state"] in ("succeeded", "failed"), 240,
+                 what="the retried job")
+        st = client.get(f"/v1/jobs/{job['id']}").json()
+        assert st["state"] == "succeeded", st["error"]
+        new = BTFStore.open(str(good))
+        assert new.attrs["status"] == "success" and new.provenance["job"] == job["id"]
+        assert sorted(p.name for p in good.parent.iterdir()) == ["good.zarr", "scan.ply"]
+    finally:
+        _clean(redis_url, key_prefix)
+
+
+def _truncate(chunk: Path) -> None:
+    chunk.write_bytes(chunk.read_bytes()[:20])
+
+
+def test_a_damaged_capture_fails_naming_array_and_chunk_and_leaves_no_running_store(data):
+    cap = data / "captures" / "cap.zarr"
+    _truncate(cap / "images" / "c" / "2" / "0" / "0" / "0")
+    out = data / "objects" / "fresh.zarr"
+    spec = stages.with_work_path({"capture": str(cap), "scan": str(data / "objects" / "scan.ply"),
+                                  "out": str(out), "params": {**stages_params(), **SMALL}}, "t1")
+    with pytest.raises(DamagedStore, match=r"array 'images' chunk \(2, 0, 0, 0\)"):
+        stages.run_inline(spec)
+    assert not out.exists()
+    assert BTFStore.open(spec["work"]).attrs["status"] == "failed"
+    # the command line: one line, non-zero, nothing left running
+    env = {**os.environ, "PYTHONPATH": str(REPO / "services")}
+    good = data / "objects" / "good.zarr"
+    before = _digest(good)
+    p = subprocess.run([sys.executable, "-m", "lightdome", "process", str(cap), "--out", str(good),
+                        "--eager", "--n-patches", "48"], capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 2 and "--replace" in p.stderr  # an existing store needs --replace
+    p = subprocess.run([sys.executable, "-m", "lightdome", "process", str(cap), "--out", str(good), "--replace",
+                        "--scan", str(data / "objects" / "scan.ply"), "--eager", "--params", '{"n_patches": 48, "block_size": 12, "voxel_resolution": 48}'],
+                       capture_output=True, text=True, env=env, timeout=300)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
+    assert len(lines) == 1 and "'images' chunk (2, 0, 0, 0)" in lines[0] and "cap.zarr" in lines[0], p.stderr
+    assert _digest(good) == before
+    leftovers = [q for q in good.parent.iterdir() if ".partial-" in q.name]
+    assert leftovers and all(BTFStore.open(str(q)).attrs["status"] == "failed" for q in leftovers)
+    assert not [q for q in data.rglob("zarr.json")
+                if (json.loads(q.read_text()).get("attributes") or {}).get("status") == "running"]
+    # a missing array is named, not a bare KeyError
+    shutil.rmtree(cap / "written")
+    p = subprocess.run([sys.executable, "-m", "lightdome", "process", str(cap), "--out", str(out),
+                        "--scan", str(data / "objects" / "scan.ply"), "--eager", "--n-patches", "48"],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 1 and "array 'written' is missing" in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def stages_params() -> dict:
+    from lightdome.models.jobs import PipelineParams
+
+    return PipelineParams().model_dump()
