@@ -110,6 +110,13 @@ def test_compose_commands_are_the_commands_the_tests_run(tmp_path):
     # the same options in both where it matters: the render service serves, the web gateway fronts all
     render = next(s for s in specs if s.name == "render").argv
     assert "--serve" in render and "--serve" in COMPOSE["services"]["render"]["command"]
+    # the job API knows the folders (issue 16): outs only in objects/, never in captures/
+    jobs = parse_cli(next(s for s in specs if s.name == "jobs").argv[3:])[1].params
+    assert jobs["objects_dir"] == str(opts.objects_dir.resolve())
+    assert jobs["captures_dir"] == str(opts.captures_dir.resolve())
+    assert jobs["data_root"] == str(opts.data_dir.resolve())
+    compose_jobs = parse_cli([_expand(a) for a in COMPOSE["services"]["jobs"]["command"]])[1].params
+    assert compose_jobs["objects_dir"] == "/data/objects" and compose_jobs["captures_dir"] == "/data/captures"
     web = parse_cli([_expand(a) for a in COMPOSE["services"]["web"]["command"]])[1].params
     assert web["rig_url"] == "http://rig:8001" and web["objects_dir"] == Path("/data/objects")
 

@@ -147,7 +147,11 @@ def test_process_turns_a_finished_session_into_a_job(stack):
     assert early.status_code == 409 and "only a session that finished" in early.json()["detail"]
     wait_for(lambda: httpx.get(f"{stack.web}/api/rig/v1/sessions/s1").json()["state"] == "finished", 30,
              what="session s1 to finish")
-    assert httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1"}).status_code == 401
+    objects = stack.root / "objects"
+    for headers in ({}, {"Authorization": "Bearer wrong"}):  # issue 16: nothing is written before the token
+        r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1"}, headers=headers)
+        assert r.status_code == 401
+        assert not (objects / "o1.scan.ply").exists() and not (objects / "o1.scan.truth.json").exists()
     r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1"}, headers=auth)
     assert r.status_code == 200, r.text
     job = r.json()
@@ -155,7 +159,23 @@ def test_process_turns_a_finished_session_into_a_job(stack):
     assert job["request"]["out"] == f"{stack.root}/objects/o1.zarr"
     # the range scan was taken out of the capture store into a PLY the workers can read
     assert job["request"]["scan"] == f"{stack.root}/objects/o1.scan.ply"
-    assert (stack.root / "objects" / "o1.scan.ply").read_bytes().startswith(b"ply\n")
+    scan = (objects / "o1.scan.ply").read_bytes()
+    assert scan.startswith(b"ply\n")
+    # while that job runs, nobody writes over its scan; once done, the object is replaced only on request
+    (objects / "o1.scan.ply").write_bytes(scan + b"marker")
+    r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1", "replace": True},
+                   headers=auth)
+    assert r.status_code == 409 and job["id"] in r.json()["detail"], r.text
+    assert (objects / "o1.scan.ply").read_bytes() == scan + b"marker"
+    wait_for(lambda: httpx.get(f"{stack.web}/api/jobs/v1/jobs/{job['id']}").json()["state"] == "succeeded", 30,
+             what="the job")
+    r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1"}, headers=auth)
+    assert r.status_code == 409 and "replace" in r.json()["detail"], r.text
+    assert (objects / "o1.scan.ply").read_bytes() == scan + b"marker"
+    r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1", "replace": True},
+                   headers=auth)
+    assert r.status_code == 200 and r.json()["request"]["replace"] is True, r.text
+    assert (objects / "o1.scan.ply").read_bytes() == scan and not (objects / "o1.scan.ply.prev").exists()
     assert httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "a/b"},
                       headers=auth).status_code == 422
 
