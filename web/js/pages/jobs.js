@@ -68,6 +68,8 @@ export function mount(main) {
   const objectIn = h("input", { id: "job-object", type: "text", placeholder: "same as the session", pattern: "[A-Za-z0-9][A-Za-z0-9._-]{0,63}" });
   const paramsIn = h("input", { id: "job-params", type: "text", size: 40, placeholder: '{"max_rank": 16}  (optional; defaults follow the capture)' });
   const submitBtn = h("button", { type: "button", class: "primary", id: "submit-job", onclick: submit }, "Process");
+  // an existing object is replaced only when asked (the old store stays until the new one is complete)
+  const replaceIn = h("input", { type: "checkbox", id: "job-replace" });
   const formErr = h("p", { class: "error", role: "alert", id: "job-error" });
   const tbody = h("tbody", { id: "jobs" });
   const listState = h("p", { class: "muted", id: "jobs-state" });
@@ -79,7 +81,8 @@ export function mount(main) {
       h("div", { class: "row" },
         h("label", { for: "job-capture" }, "Capture session"), captureSel,
         h("label", { for: "job-object" }, "Object name"), objectIn,
-        h("label", { for: "job-params" }, "Pipeline parameters (JSON)"), paramsIn, submitBtn), formErr),
+        h("label", { for: "job-params" }, "Pipeline parameters (JSON)"), paramsIn,
+        h("label", { for: "job-replace" }, replaceIn, " Replace the existing object"), submitBtn), formErr),
     h("div", { class: "card" }, h("h2", {}, "All jobs"), listState,
       h("div", { class: "table-wrap" }, h("table", {},
         h("thead", {}, h("tr", {}, ...["Job", "Object", "State", "Stage", "Progress", "ETA", "Error", ""].map((t) => h("th", { scope: "col" }, t)))),
@@ -105,6 +108,7 @@ export function mount(main) {
       // The gateway turns a session name into the job API's request (it knows where stores live).
       const body = { session: captureSel.value };
       if (objectIn.value.trim()) body.object = objectIn.value.trim();
+      if (replaceIn.checked) body.replace = true;
       if (paramsIn.value.trim()) {
         try { body.params = JSON.parse(paramsIn.value); } catch (e) { throw new Error(`parameters are not valid JSON: ${e.message}`); }
       }

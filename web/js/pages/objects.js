@@ -55,7 +55,9 @@ export function mount(main) {
       state.className = "muted";
       list.replaceChildren(...objs.map((o) => {
         const id = objectId(o);
-        return h("li", {}, h("button", { type: "button", "data-object": id, onclick: () => show(id) }, id));
+        const damaged = o.status === "damaged"; // the render service cannot read it: say why, by name
+        return h("li", {}, h("button", { type: "button", "data-object": id, onclick: () => show(id) }, id),
+          damaged ? h("span", { class: "down-state", "data-damaged": id }, ` damaged: ${o.reason || ""}`) : null);
       }));
     } catch (e) {
       state.textContent = `Render service unavailable: ${e.message}`;
