@@ -16,6 +16,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 REDIS_URL = os.environ.get("LIGHTDOME_TEST_REDIS", "redis://127.0.0.1:6379/0")
+# Starlette's TestClient sends "Host: testserver"; every service's Guard answers only its configured names.
+os.environ.setdefault("LIGHTDOME_ALLOWED_HOSTS", "testserver")
 ARTIFACTS = Path(os.environ.get("LIGHTDOME_TEST_ARTIFACTS", REPO / "test-artifacts"))
 
 

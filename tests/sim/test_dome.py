@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import sys
 
+import httpx
 import numpy as np
 import pytest
 import yaml
@@ -82,7 +83,7 @@ def _move_alpha(link, ticks: int) -> int:
 def test_dome_captures_at_present_servo_positions(dome):
     info, link = dome
     url = info["url"]
-    cam, scanner, world = SimDomeCamera(url, token=TOKEN), SimDomeScanner(url), SimDomeWorld(url, token=TOKEN)
+    cam, scanner, world = SimDomeCamera(url, token=TOKEN), SimDomeScanner(url, token=TOKEN), SimDomeWorld(url, token=TOKEN)
     try:
         assert isinstance(cam, Camera) and isinstance(scanner, RangeScanner)
         ci = cam.info()
@@ -109,6 +110,12 @@ def test_dome_captures_at_present_servo_positions(dome):
             cam.capture()
         assert cam.capture().meta["index"] >= 2
 
+        # exposing, capturing and scanning cost the dome a render: the token, checked before anything runs
+        frames_before = world.status()["frames"]
+        for method, path in [("POST", "/v1/camera/trigger"), ("POST", "/v1/camera/capture"),
+                             ("POST", "/v1/scanner/scan")]:
+            assert httpx.request(method, url + path, timeout=10).status_code == 401
+        assert world.status()["frames"] == frames_before
         # removing the object gives the background plate; changes need the token
         with pytest.raises(HardwareError, match="401"):
             SimDomeWorld(url, token="wrong").remove_object()
@@ -185,3 +192,43 @@ def test_triggered_frames_are_rendered_at_the_pose_of_their_exposure(dome):
         assert cam.fetch(cam.trigger()).image.shape == (H, W, 3)
         with pytest.raises(CameraError, match="404"):
             cam.fetch(10_000)  # never triggered
+
+
+def test_trigger_queue_is_bounded():
+    """Triggers faster than the readout: at most MAX_PENDING_READOUTS wait, the next gets 503 + Retry-After,
+    and the camera works again once the readout catches up (no restart)."""
+    import threading
+
+    from fastapi.testclient import TestClient
+
+    from lightdome.sim.dome import MAX_PENDING_READOUTS, DomeSettings, DomeWorld, create_app
+
+    world = DomeWorld("can", time_scale=0, width=16, height=12, seed=1)
+    gate = threading.Event()
+    real = world.renderer
+
+    class Slow:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        def render_pose(self, *a, **kw):
+            gate.wait(30)
+            return real.render_pose(*a, **kw)
+
+    world._renderer = Slow()
+    try:
+        c = TestClient(create_app(DomeSettings(token=TOKEN), world))
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        for _ in range(MAX_PENDING_READOUTS):
+            assert c.post("/v1/camera/trigger", headers=auth).status_code == 200
+        r = c.post("/v1/camera/trigger", headers=auth)
+        assert r.status_code == 503 and r.headers["retry-after"] == "1" and "readout" in r.json()["detail"]
+        assert c.post("/v1/camera/capture", headers=auth).status_code == 503
+        assert world.frames == MAX_PENDING_READOUTS  # refused triggers are not frames
+        gate.set()
+        wait_for(lambda: world._pending == 0, 30, what="the readout to catch up")
+        r = c.post("/v1/camera/trigger", headers=auth)
+        assert r.status_code == 200 and r.json()["index"] == MAX_PENDING_READOUTS
+    finally:
+        gate.set()
+        world.close()

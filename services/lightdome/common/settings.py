@@ -11,6 +11,10 @@ def default_token() -> str | None:
     return os.environ.get("LIGHTDOME_TOKEN")
 
 
+def default_allowed_hosts() -> list[str]:
+    return [h.strip() for h in os.environ.get("LIGHTDOME_ALLOWED_HOSTS", "").split(",") if h.strip()]
+
+
 class ServiceSettings(BaseModel):
     host: str = Field("127.0.0.1", description="address to bind; 127.0.0.1 unless told otherwise")
     port: int = Field(8000, ge=0, le=65535)
@@ -18,3 +22,13 @@ class ServiceSettings(BaseModel):
                               description="bearer token for actions that move hardware or change data "
                                           "(env LIGHTDOME_TOKEN)")
     max_body_bytes: int = Field(16 * 1024 * 1024, gt=0)
+    allowed_hosts: list[str] = Field(default_factory=default_allowed_hosts,
+                                     description="Host header names answered besides 127.0.0.1, localhost, ::1 "
+                                                 "and the bind host; '*' for any (env LIGHTDOME_ALLOWED_HOSTS, "
+                                                 "comma-separated)")
+
+    def allowed_host_names(self) -> frozenset[str]:
+        """Every Host name this service answers (the rest get 400: DNS rebinding)."""
+        from lightdome.common.security import allowed_host_names
+
+        return allowed_host_names(self.host, self.allowed_hosts)

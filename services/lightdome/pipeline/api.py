@@ -15,7 +15,7 @@ from fastapi import Depends, FastAPI, HTTPException, Request
 from sse_starlette.sse import EventSourceResponse
 
 from lightdome.common.observability import instrument
-from lightdome.common.security import BodySizeLimit, token_dependency
+from lightdome.common.security import install_guard, token_dependency
 from lightdome.models.jobs import STAGES, JobList, JobRequest, JobState, JobStatus
 from lightdome.pipeline.board import TERMINAL, open_board
 from lightdome.pipeline.settings import PipelineSettings
@@ -112,7 +112,7 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
     settings = settings or PipelineSettings()
     app = FastAPI(title="lightdome pipeline jobs", version="1",
                   description="Processing jobs: capture store + range scan -> BTF store.")
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
     auth = token_dependency(settings.token)
     state: dict = {}
 

@@ -1,6 +1,6 @@
 """The render service: FastAPI app over a directory of BTF stores (``<stores>/<id>.zarr``).
 
-Endpoints (reading needs no token; nothing here changes data):
+Endpoints (reading needs no token; a render costs CPU, so it needs the token when the service has one):
 
 * ``GET /healthz``
 * ``GET /v1/objects`` — the stores with a summary each
@@ -22,14 +22,14 @@ import threading
 import time
 from pathlib import Path
 
-from fastapi import FastAPI, HTTPException, Query, Request
+from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import Counter, Gauge, Histogram
 from pydantic import BaseModel, Field
 
 from lightdome.common.observability import instrument
-from lightdome.common.security import BodySizeLimit, validate_name
+from lightdome.common.security import install_guard, token_dependency, validate_name
 from lightdome.common.settings import ServiceSettings
 from lightdome.models.render_request import RenderRequest
 
@@ -135,7 +135,8 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
 
     app = FastAPI(title="lightdome render service", version="1",
                   description="Renders BTF stores, deformed, under any camera and lamps (docs/render.md).")
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
+    auth = Depends(token_dependency(settings.token))
     registry = instrument(app, "render")
     render_seconds = Histogram("lightdome_render_seconds", "successful renders: store read, render and "
                                "encoding (the X-Render-Time-Ms header)", registry=registry,
@@ -193,7 +194,7 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
         attrs = _open_attrs(oid)
         return ObjectDetail(**_summary_from_attrs(oid, attrs), attrs=_json_safe(attrs))
 
-    @app.post("/v1/objects/{object_id}/renders",
+    @app.post("/v1/objects/{object_id}/renders", dependencies=[auth],
               responses={200: {"content": {m: {} for m in output.FORMATS.values()},
                                "description": "the rendered image"},
                          404: {"description": "unknown object"}, 422: {"description": "invalid request"},

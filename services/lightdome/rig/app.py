@@ -16,7 +16,7 @@ from pydantic import Field
 from sse_starlette.sse import EventSourceResponse
 
 from lightdome.common.observability import Delegate, instrument
-from lightdome.common.security import BodySizeLimit, token_dependency
+from lightdome.common.security import install_guard, token_dependency
 from lightdome.common.settings import ServiceSettings
 from lightdome.hardware.errors import BusError, MoveTimeout, SoftLimitError
 from lightdome.hardware.protocols import HardwareError
@@ -66,7 +66,7 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
 
     app = FastAPI(title="lightdome rig", version="1",
                   description="Rig controller: servos, camera, scanner and capture sessions.", lifespan=lifespan)
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
     # /metrics: request metrics plus the controller's own (frames, moves, sessions), once it has started
     registry = instrument(app, "rig")
     registry.register(Delegate(lambda: holder["ctl"].metrics.registry if "ctl" in holder else None))
@@ -148,7 +148,7 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
         except KeyError as exc:
             raise NotFound(str(exc.args[0])) from exc
 
-    @app.post("/v1/plans/estimate", tags=["plans"])
+    @app.post("/v1/plans/estimate", tags=["plans"], dependencies=[auth])
     def estimate(req: PlanRequest) -> PlanEstimate:
         """Frame count and modelled duration of a plan (built-in name or inline) on this rig."""
         c = ctl()

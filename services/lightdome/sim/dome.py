@@ -19,13 +19,14 @@ Endpoints (token = ``Authorization: Bearer`` when the dome has a token):
 ``GET  /healthz``                             ``{"ok": true, "scene": ..., "emulator": bool}``
 ``GET  /v1/camera/info``                      intrinsics/extrinsics (CameraInfo fields), exposure, lamp
 ``PUT  /v1/camera/exposure``           token  ``{"exposure_ms": 20}``
-``POST /v1/camera/trigger``                   expose one frame; answers at exposure end with its
+``POST /v1/camera/trigger``            token  expose one frame; answers at exposure end with its
                                               metadata (``FrameMeta`` JSON, ``index`` to fetch it by);
-                                              503 when the frame is dropped (fault injection)
+                                              503 when the frame is dropped (fault injection), or with
+                                              ``Retry-After`` when 8 frames wait for readout
 ``GET  /v1/camera/frames/{index}``            the triggered frame once read out: ``?format=png|npy``,
                                               ``&timeout_s=``; metadata in ``X-Lightdome-Frame``; 404 not
                                               in the buffer, 503 readout lost (fault), 504 not ready
-``POST /v1/camera/capture``                   trigger + fetch in one call: ``?format=png`` (default) or
+``POST /v1/camera/capture``            token  trigger + fetch in one call: ``?format=png`` (default) or
                                               ``npy``; metadata as JSON in the ``X-Lightdome-Frame``
                                               header; 503 when the frame is dropped (fault injection)
 ``GET  /v1/world``                            object present, faults, exposure, present angles
@@ -33,7 +34,7 @@ Endpoints (token = ``Authorization: Bearer`` when the dome has a token):
 ``PUT  /v1/world/lamp``                token  ``{"on": false}`` switches the lamp off (dark frames)
 ``PUT  /v1/faults/camera``             token  ``{"drop_next": 2, "drop_probability": 0.1, "lose_frames": [5]}``
 ``DELETE /v1/faults``                  token  clear camera faults
-``POST /v1/scanner/scan``                     the scan PLY (``application/octet-stream``)
+``POST /v1/scanner/scan``              token  the scan PLY (``application/octet-stream``)
 ``GET  /v1/scanner/truth``                    the scanner's true transform, for scoring
 =====================================  =====  ===========================================================
 """
@@ -58,7 +59,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
 from lightdome.common.observability import instrument
-from lightdome.common.security import BodySizeLimit, token_dependency
+from lightdome.common.security import install_guard, token_dependency
 from lightdome.common.settings import ServiceSettings
 from lightdome.models.rig_config import RigConfig
 from lightdome.models.scene import Scene
@@ -151,6 +152,11 @@ class FrameNotFound(KeyError):
 
 
 FRAME_BUFFER = 8  # frames kept for fetching; older ones are dropped from the buffer
+MAX_PENDING_READOUTS = FRAME_BUFFER  # triggers whose image is not yet read out; more get CameraBusy (503)
+
+
+class CameraBusy(RuntimeError):
+    """The readout queue is full: the trigger is refused (not counted); retry after the readout catches up."""
 
 
 class DomeWorld:
@@ -191,6 +197,7 @@ class DomeWorld:
         self._scan = None
         self._readout: ThreadPoolExecutor | None = None
         self._buffer: collections.OrderedDict[int, tuple[Future, FrameMeta]] = collections.OrderedDict()
+        self._pending = 0  # frames submitted to the readout and not read out yet (bounded: CameraBusy)
 
     @property
     def renderer(self):
@@ -240,6 +247,9 @@ class DomeWorld:
     def begin_exposure(self) -> dict:
         """First half of :meth:`trigger` (quick): read the present angles, start the readout."""
         with self._lock:
+            if self._pending >= MAX_PENDING_READOUTS:
+                raise CameraBusy(f"the camera has {self._pending} frames waiting for readout (at most "
+                                 f"{MAX_PENDING_READOUTS}); trigger again once they are read out")
             exposure = self.exposure_ms
             present = self.object_present
             lamp_on = self.lamp_on
@@ -250,13 +260,20 @@ class DomeWorld:
             index = self.frames
             lose = index in self.faults.lose_frames
             self.frames += 1
+            if not drop:
+                self._pending += 1  # reserved here, under the lock, so concurrent triggers cannot overshoot
         t0 = time.time()
         started = time.monotonic()
         ticks = self.ticks()
         ang = self.angles(ticks)
         job = None
         if not drop:  # rendering goes on beside the exposure and after it
-            job = self.readout.submit(self._read_out, ang, present, lamp_on, exposure, lose, index)
+            try:
+                job = self.readout.submit(self._read_out, ang, present, lamp_on, exposure, lose, index)
+            except RuntimeError:  # the readout is shut down (the dome is closing)
+                self._read_out_done(None)
+                raise
+            job.add_done_callback(self._read_out_done)
         return {"index": index, "t0": t0, "started": started, "exposure": exposure, "ticks": ticks, "ang": ang,
                 "present": present, "lamp_on": lamp_on, "drop": drop, "job": job}
 
@@ -282,6 +299,10 @@ class DomeWorld:
             while len(self._buffer) > FRAME_BUFFER:
                 self._buffer.popitem(last=False)
         return meta
+
+    def _read_out_done(self, _job) -> None:
+        with self._lock:
+            self._pending -= 1
 
     def _read_out(self, ang: dict[str, float], present: bool, lamp_on: bool, exposure: float, lose: bool,
                   index: int) -> np.ndarray:
@@ -363,7 +384,7 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
     settings = settings or DomeSettings()
     app = FastAPI(title="lightdome simulated dome", version="1",
                   description="Camera, range scanner and world state of the simulated dome.")
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
     auth = token_dependency(settings.token)
     state: dict = {"world": world}
 
@@ -398,14 +419,18 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
     image_responses = {"content": {"image/png": {}, "application/octet-stream": {}},
                        "description": "the frame; metadata in the X-Lightdome-Frame header"}
 
-    @app.post("/v1/camera/trigger", tags=["camera"],
-              responses={503: {"description": "the frame was dropped; trigger again"}})
+    @app.post("/v1/camera/trigger", tags=["camera"], dependencies=[Depends(auth)],
+              responses={503: {"description": "the frame was dropped, or the readout queue is full "
+                                              "(Retry-After): trigger again"}})
     async def trigger() -> FrameMeta:
         """Expose one frame; answers when the exposure ends. Fetch the image with GET /v1/camera/frames/{index}."""
         # async: the exposure is a timer on the event loop, so the answer does not wait for a worker thread
         # to wake up and get the GIL back from the readout (which renders meanwhile)
         w = state["world"] or await run_in_threadpool(get_world)
-        exposing = w.begin_exposure()
+        try:
+            exposing = w.begin_exposure()
+        except CameraBusy as exc:
+            raise HTTPException(503, str(exc), headers={"Retry-After": "1"}) from exc
         left = w.exposure_left_s(exposing)
         if left > 0:
             await asyncio.sleep(left)
@@ -431,13 +456,15 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
             raise HTTPException(504, str(exc)) from exc
         return _image_response(image, meta, format)
 
-    @app.post("/v1/camera/capture", tags=["camera"], response_class=Response,
+    @app.post("/v1/camera/capture", tags=["camera"], response_class=Response, dependencies=[Depends(auth)],
               responses={200: image_responses, 503: {"description": "the frame was dropped; retry"}})
     def capture(format: str = formats()) -> Response:
         """Trigger and fetch in one call: answers with the image once it is read out."""
         w = get_world()
         try:
             image, meta = w.capture()
+        except CameraBusy as exc:
+            raise HTTPException(503, str(exc), headers={"Retry-After": "1"}) from exc
         except DroppedFrame as exc:
             raise HTTPException(503, str(exc), headers={"Retry-After": "0"}) from exc
         return _image_response(image, meta, format)
@@ -470,7 +497,7 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
         w.faults = CameraFaults()
         return w.status()
 
-    @app.post("/v1/scanner/scan", tags=["scanner"], response_class=Response,
+    @app.post("/v1/scanner/scan", tags=["scanner"], response_class=Response, dependencies=[Depends(auth)],
               responses={200: {"content": {"application/octet-stream": {}}, "description": "PLY mesh, mm"}})
     def scan() -> Response:
         data, _ = get_world().scan()

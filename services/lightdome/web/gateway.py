@@ -33,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.background import BackgroundTask
 
 from lightdome.common.observability import JsonFormatter, mount_metrics  # noqa: F401 (web/cli.py)
-from lightdome.common.security import BodySizeLimit, validate_name
+from lightdome.common.security import install_guard, validate_name
 from lightdome.models.render_request import RenderRequest
 from lightdome.web.settings import BACKENDS, GatewaySettings
 
@@ -134,7 +134,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
 
     app = FastAPI(title="lightdome web gateway", version="1", lifespan=lifespan,
                   description=__doc__.split("\n\n")[0])
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
     app.state.settings = settings
 
     # ----------------------------------------------------------------- health, metrics, config
