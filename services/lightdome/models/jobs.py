@@ -110,6 +110,13 @@ class JobRequest(BaseModel):
     out: str = Field(..., min_length=1, description="BTF store URL or path to write")
     params: PipelineParams = Field(default_factory=PipelineParams)
 
+    @field_validator("capture", "scan", "out")
+    @classmethod
+    def _no_control_characters(cls, v: str) -> str:
+        if any(ord(ch) < 32 or ord(ch) == 127 for ch in v):  # a NUL byte fails deep in os/zarr calls
+            raise ValueError("paths and URLs must not contain NUL or other control characters")
+        return v
+
 
 class JobStatus(BaseModel):
     """One-call status of a job."""

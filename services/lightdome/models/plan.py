@@ -27,7 +27,7 @@ MAX_FRAMES = 20_000
 class AxisRange(BaseModel):
     """Evenly spaced values from ``start`` to ``stop`` inclusive (when ``stop`` falls on the grid)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     start: float
     stop: float
     step: float = Field(..., gt=0)
@@ -35,9 +35,11 @@ class AxisRange(BaseModel):
     def values(self) -> list[float]:
         if self.stop < self.start:
             raise ValueError(f"range stop {self.stop} is below start {self.start}")
-        n = int(math.floor((self.stop - self.start) / self.step + 1e-9)) + 1
-        if n > MAX_FRAMES:
-            raise ValueError(f"range has {n} values, more than {MAX_FRAMES}")
+        span = (self.stop - self.start) / self.step  # a tiny step overflows to inf: never int(inf)
+        if not math.isfinite(span) or span + 1 > MAX_FRAMES:
+            raise ValueError(f"range {self.start}..{self.stop} in steps of {self.step} has more than "
+                             f"{MAX_FRAMES} values")
+        n = int(math.floor(span + 1e-9)) + 1
         return [round(self.start + k * self.step, 9) for k in range(n)]
 
 
@@ -119,11 +121,14 @@ class Backgrounds(BaseModel):
 class CapturePlan(BaseModel):
     """What a capture session does. Exactly one of ``grid`` and ``poses``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "description": f"What a capture session does. Exactly one of `grid` and `poses`; at most {MAX_FRAMES} "
+                       "poses either way (a grid's product of axis values counts)."})
     name: str = Field("custom", max_length=64)
     description: str = Field("", max_length=2000)
-    grid: AxisGrid | None = None
-    poses: list[Pose] | None = Field(None, max_length=MAX_FRAMES)
+    grid: AxisGrid | None = Field(None, description=f"every combination of the axis values, at most {MAX_FRAMES}")
+    poses: list[Pose] | None = Field(None, max_length=MAX_FRAMES,
+                                     description=f"explicit poses, at most {MAX_FRAMES}")
     backgrounds: Backgrounds | None = Field(default_factory=Backgrounds,
                                             description="null: no background plates")
     order: Literal["min-travel", "as-given"] = "min-travel"
@@ -178,10 +183,34 @@ def move_time(rig: RigConfig, a: dict[str, float], b: dict[str, float]) -> float
     return max(rig.axes[n].move_time_s(a[n], b[n]) for n in AXES)
 
 
+GREEDY_MAX = 400  # up to this many poses: greedy nearest neighbour + 2-opt (bounded cost); above: a sweep
+SWEEP_BIN_DEG = 5.0
+
+
+def _sweep(idx: list[int], pts: list[dict[str, float]], levels: tuple[str, ...], reverse: bool) -> list[int]:
+    """Boustrophedon over ``levels`` (5° bins, outer to inner), the last axis by value; O(n log n)."""
+    name = levels[0]
+    if len(levels) == 1:
+        return sorted(idx, key=lambda i: (pts[i][name], i), reverse=reverse)
+    groups: dict[int, list[int]] = {}
+    for i in idx:
+        groups.setdefault(math.floor(pts[i][name] / SWEEP_BIN_DEG), []).append(i)
+    out: list[int] = []
+    for k, key in enumerate(sorted(groups, reverse=reverse)):
+        out += _sweep(groups[key], pts, levels[1:], reverse=(k % 2 == 1))
+    return out
+
+
 def order_min_travel(poses: list[Pose], rig: RigConfig, start: dict[str, float]) -> list[Pose]:
-    """Greedy nearest neighbour from ``start`` under the motion model, improved by 2-opt (deterministic)."""
+    """Greedy nearest neighbour from ``start`` under the motion model, improved by 2-opt (deterministic).
+
+    Up to :data:`GREEDY_MAX` poses (every built-in plan); a larger plan is swept instead (λ, β, γ in 5° bins,
+    serpentine, α innermost), in O(n log n), so that ordering and estimating a 20,000-pose plan stay cheap.
+    """
     pts = [p.as_dict() for p in poses]
     n = len(pts)
+    if n > GREEDY_MAX:
+        return [poses[i] for i in _sweep(list(range(n)), pts, ("lambda", "beta", "gamma", "alpha"), False)]
     remaining = list(range(n))
     tour: list[int] = []
     cur = start
@@ -233,7 +262,9 @@ class PlanEstimate(BaseModel):
 
 def estimate_plan(plan: CapturePlan, rig: RigConfig, start: dict[str, float] | None = None,
                   exposure_ms: float | None = None) -> PlanEstimate:
-    """Frames and modelled duration: background plates first (λ moves only), then the ordered frames."""
+    """Frames and modelled duration: background plates first (λ moves only), then the ordered frames.
+
+    Linear in the pose count beyond :data:`GREEDY_MAX` poses (O(n log n) for the sweep order)."""
     cur = dict(start or rig.home)
     motion = 0.0
     travel = {n: 0.0 for n in AXES}

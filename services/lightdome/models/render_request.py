@@ -17,13 +17,16 @@ def _finite(v: list[float]) -> list[float]:
 
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+MAX_COORD_MM = 1e6  # camera and lamp coordinates: within a kilometre (squares stay far from overflow)
+BoundedVec3 = Annotated[list[Annotated[float, Field(ge=-MAX_COORD_MM, le=MAX_COORD_MM)]],
+                        Field(min_length=3, max_length=3)]
 
 
 class CameraSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    position: Vec3 = Field(..., description="mm, object frame")
-    look_at: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
-    up: Vec3 = Field(default_factory=lambda: [0.0, 1.0, 0.0])
+    position: BoundedVec3 = Field(..., description="mm, object frame")
+    look_at: BoundedVec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    up: BoundedVec3 = Field(default_factory=lambda: [0.0, 1.0, 0.0])
     fov_deg: float = Field(30.0, gt=0, lt=179)
     width: int = Field(512, ge=8, le=4096)
     height: int = Field(512, ge=8, le=4096)
@@ -35,8 +38,10 @@ class CameraSpec(BaseModel):
         if self.width * self.height > MAX_PIXELS:
             raise ValueError(f"image of {self.width}×{self.height} exceeds {MAX_PIXELS} pixels")
         d = [a - b for a, b in zip(self.look_at, self.position, strict=True)]
-        if math.sqrt(sum(x * x for x in d)) < 1e-6:
+        norm = math.sqrt(sum(x * x for x in d))
+        if norm < 1e-6:
             raise ValueError("camera position and look_at coincide")
+        d = [x / norm for x in d]  # as the camera model does: forward normalised, then forward × up
         cross = [d[1] * self.up[2] - d[2] * self.up[1], d[2] * self.up[0] - d[0] * self.up[2],
                  d[0] * self.up[1] - d[1] * self.up[0]]
         if math.sqrt(sum(x * x for x in cross)) < 1e-9:
@@ -51,8 +56,8 @@ class LightSpec(BaseModel):
     dome's lamp distance)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    position: Vec3 | None = None
-    direction: Vec3 | None = None
+    position: BoundedVec3 | None = None
+    direction: BoundedVec3 | None = None
     intensity: float = Field(1.0, ge=0, le=1000)
     color: Vec3 = Field(default_factory=lambda: [1.0, 1.0, 1.0])
 
