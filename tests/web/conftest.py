@@ -27,7 +27,8 @@ def free_port() -> int:
 def start(argv: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
     fh = open(log, "wb")
     return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True,
-                            env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
+                            env={**os.environ, "PYTHONPATH": os.pathsep.join(
+                                [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]), **(env or {})})
 
 
 def stop(proc: subprocess.Popen) -> None:

@@ -88,7 +88,7 @@ def test_backend_down_or_unset_is_a_clear_json_error():
         r = c.get("/api/rig/v1/servos")
         assert r.status_code == 502
         assert r.json()["service"] == "rig" and "not reachable" in r.json()["detail"]
-        r = c.post("/api/jobs/v1/jobs", json={})
+        r = c.post("/api/jobs/v1/jobs", json={}, headers={"Authorization": "Bearer t"})
         assert r.status_code == 503 and "not configured" in r.json()["detail"]
         assert c.get("/api/nothing/here").status_code == 404
         h = c.get("/healthz")
@@ -97,8 +97,7 @@ def test_backend_down_or_unset_is_a_clear_json_error():
         assert c.get("/healthz", params={"require": "all"}).status_code == 503
         m = c.get("/metrics").text
         assert 'lightdome_gateway_upstream_errors_total{backend="rig",kind="unreachable"} 1.0' in m
-        assert c.post("/api/rig/v1/jog", content=b"x" * 100,
-                      headers={"content-length": str(17 * 1024 * 1024)}).status_code == 413
+        assert c.post("/api/rig/v1/jog", content=b"x" * 100, headers={"Authorization": "Bearer t", "content-length": str(17 * 1024 * 1024)}).status_code == 413
 
 
 def test_health_is_green_and_metrics_count_requests(stack):
@@ -107,7 +106,8 @@ def test_health_is_green_and_metrics_count_requests(stack):
     assert h.json()["status"] == "ok"
     assert all(b["ok"] for b in h.json()["backends"].values())
     httpx.get(f"{stack.web}/api/render/v1/objects")
-    httpx.post(f"{stack.web}/api/render/v1/objects/nope/renders", json=REQ)  # 404 from the render service
+    httpx.post(f"{stack.web}/api/render/v1/objects/nope/renders", json=REQ,
+               headers={"Authorization": f"Bearer {stack.token}"})  # 404 from the render service
     m = httpx.get(f"{stack.web}/metrics").text
     assert 'lightdome_gateway_render_seconds_count{status="404"} 1.0' in m
     assert re.search(r'lightdome_gateway_requests_total\{backend="render",status="200"\} [1-9]', m)
@@ -115,22 +115,30 @@ def test_health_is_green_and_metrics_count_requests(stack):
 
 
 def test_truth_renders_png_and_validates(stack):
-    r = httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": REQ}, timeout=60)
+    auth = {"Authorization": f"Bearer {stack.token}"}
+    assert httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": REQ}).status_code == 401
+    r = httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": REQ}, timeout=60, headers=auth)
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     assert Image.open(io.BytesIO(r.content)).size == (32, 32)
-    bad = httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": {**REQ, "lights": []}})
+    bad = httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": {**REQ, "lights": []}}, headers=auth)
     assert bad.status_code == 422 and "lights" in json.dumps(bad.json()["detail"])
-    assert httpx.post(f"{stack.web}/api/truth", json={"scene": "../etc", "request": REQ}).status_code == 422
-    r = httpx.post(f"{stack.web}/api/truth", json={"scene": "nosuch", "request": REQ}, timeout=60)
+    assert httpx.post(f"{stack.web}/api/truth", json={"scene": "../etc", "request": REQ},
+                      headers=auth).status_code == 422
+    # never a path: a file that exists in the gateway's folder answers as any unknown name does
+    for scene in ("pyproject.toml", "README.md", "no-such-file.yaml"):
+        r = httpx.post(f"{stack.web}/api/truth", json={"scene": scene, "request": REQ}, headers=auth)
+        assert r.status_code == 422 and r.json()["detail"].startswith(f"unknown scene {scene!r}: use one of can")
+    r = httpx.post(f"{stack.web}/api/truth", json={"scene": "nosuch", "request": REQ}, timeout=60, headers=auth)
     assert r.status_code == 422 and "unknown scene" in r.json()["detail"]
-    with TestClient(create_app(GatewaySettings(mode="hardware"))) as c:
+    with TestClient(create_app(GatewaySettings(mode="hardware", token=None))) as c:
         assert c.post("/api/truth", json={"scene": "can", "request": REQ}).status_code == 404
 
 
 def test_truth_with_alpha_is_rgba_with_the_object_coverage(stack):
+    auth = {"Authorization": f"Bearer {stack.token}"}
     plain = Image.open(io.BytesIO(httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": REQ},
-                                             timeout=60).content))
-    r = httpx.post(f"{stack.web}/api/truth?alpha=true", json={"scene": "can", "request": REQ}, timeout=60)
+                                             timeout=60, headers=auth).content))
+    r = httpx.post(f"{stack.web}/api/truth?alpha=true", json={"scene": "can", "request": REQ}, timeout=60, headers=auth)
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     rgba = Image.open(io.BytesIO(r.content))
     assert plain.mode == "RGB" and rgba.mode == "RGBA"  # RGB stays the default
@@ -180,3 +188,77 @@ def test_one_backend_down_leaves_the_others_working(stack):
     assert r.status_code == 502 and r.json()["service"] == "render"
     h = httpx.get(f"{stack.web}/healthz").json()
     assert h["backends"]["render"]["ok"] is False and h["backends"]["rig"]["ok"] is True
+
+
+def test_host_origin_and_bad_paths(stack):
+    auth = {"Authorization": f"Bearer {stack.token}"}
+    port = stack.web.rsplit(":", 1)[1]
+    assert httpx.get(f"{stack.web}/api/config", headers={"Host": f"rebind.example:{port}"}).status_code == 400
+    assert httpx.get(f"{stack.web}/api/config", headers={"Host": f"localhost:{port}"}).status_code == 200
+    r = httpx.post(f"{stack.web}/api/rig/v1/jog", json={"pose": {"alpha": 1}, "relative": True},
+                   headers={**auth, "Origin": "http://evil.example"})
+    assert r.status_code == 403
+    r = httpx.get(f"{stack.web}/api/render/v1/objects/a%00b")  # httpx.InvalidURL on the way out
+    assert r.status_code == 400 and "invalid path" in r.json()["detail"]
+
+
+def test_chunked_upload_without_token_is_refused_before_the_body(stack):
+    sent = [0]
+
+    def body():
+        for _ in range(300 * 16):  # 300 MiB in 64 KiB chunks
+            sent[0] += 65536
+            yield b"x" * 65536
+
+    r = httpx.post(f"{stack.web}/api/jobs/v1/jobs", content=body(), timeout=60)
+    assert r.status_code == 401
+    r = httpx.post(f"{stack.web}/api/jobs/v1/jobs", content=body(), timeout=60,
+                   headers={"Authorization": f"Bearer {stack.token}"})
+    assert r.status_code == 413
+
+
+def test_idempotent_requests_are_retried_once_on_a_dropped_connection(caplog):
+    """A backend that closes a kept-alive connection without answering (as uvicorn does when its keep-alive
+    ends just as a request arrives): GET goes again once and succeeds; POST does not; both are logged."""
+    import socket
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    port = srv.getsockname()[1]
+    seen = []
+
+    def serve():
+        n = 0
+        while True:
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                return
+            data = conn.recv(65536)
+            seen.append(data.split(b"\r\n", 1)[0])
+            n += 1
+            if n % 2 == 1:  # every first try: drop it
+                conn.close()
+                continue
+            conn.sendall(b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: 2\r\n"
+                         b"connection: close\r\n\r\n[]")
+            conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    settings = GatewaySettings(rig_url=f"http://127.0.0.1:{port}", jobs_url=None, render_url=None, token="t")
+    try:
+        with TestClient(create_app(settings)) as c, caplog.at_level("WARNING", logger="lightdome.web"):
+            r = c.get("/api/rig/v1/sessions")
+            assert r.status_code == 200 and r.json() == []
+            assert seen == [b"GET /v1/sessions HTTP/1.1"] * 2
+            r = c.post("/api/rig/v1/sessions", json={}, headers={"Authorization": "Bearer t"})
+            assert r.status_code == 502  # not idempotent: never sent twice
+            assert len(seen) == 3
+            m = c.get("/metrics").text
+            assert 'lightdome_gateway_upstream_errors_total{backend="rig",kind="protocol"} 2.0' in m
+        errors = [rec for rec in caplog.records if rec.getMessage() == "upstream error"]
+        assert [rec.fields["retrying"] for rec in errors] == [True, False]
+        assert all(rec.fields["backend"] == "rig" for rec in errors)
+    finally:
+        srv.close()

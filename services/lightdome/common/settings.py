@@ -6,6 +6,10 @@ import os
 
 from pydantic import BaseModel, Field
 
+# uvicorn's keep-alive for every service: longer than any dashboard poll (5 s) and than the gateway's own idle
+# expiry (15 s), so a kept-alive connection is not closed by the server just as a request goes out on it.
+KEEP_ALIVE_S = 30
+
 
 def default_token() -> str | None:
     return os.environ.get("LIGHTDOME_TOKEN")

@@ -195,7 +195,8 @@ def register(app: typer.Typer) -> None:
         setup_logging("pipeline")  # lightdome.* loggers as JSON lines on stderr
 
         s = _settings(redis, broker, prefix).model_copy(update={"host": host, "port": port})
-        uvicorn.run(create_app(s), host=host, port=port)
+        from lightdome.common.settings import KEEP_ALIVE_S
+        uvicorn.run(create_app(s), host=host, port=port, timeout_keep_alive=KEEP_ALIVE_S)
 
 
 def _scan_from_capture(capture: str, out: str) -> str:

@@ -46,7 +46,8 @@ def register(app: typer.Typer) -> None:
 
             settings = RenderSettings(stores_dir=str(stores), host=host, port=port,
                                       max_concurrent=max_concurrent, max_queue=max_queue)
-            uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
+            from lightdome.common.settings import KEEP_ALIVE_S
+            uvicorn.run(create_app(settings), host=host, port=port, log_level="info", timeout_keep_alive=KEEP_ALIVE_S)
             return
         if store is None or request is None:
             raise typer.BadParameter("a one-off render needs STORE and --request (or use --serve)")

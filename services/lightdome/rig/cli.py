@@ -35,7 +35,8 @@ def register(app: typer.Typer) -> None:
                        err=True)
         settings = RigSettings(config=str(config) if config else None, data_dir=str(data_dir), host=host,
                                port=port, token=tok)
-        uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level)
+        from lightdome.common.settings import KEEP_ALIVE_S
+        uvicorn.run(create_app(settings), host=host, port=port, log_level=log_level, timeout_keep_alive=KEEP_ALIVE_S)
 
     @app.command("capture")
     def capture_cmd(

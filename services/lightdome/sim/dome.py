@@ -60,7 +60,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from lightdome.common.observability import instrument
 from lightdome.common.security import install_guard, token_dependency
-from lightdome.common.settings import ServiceSettings
+from lightdome.common.settings import KEEP_ALIVE_S, ServiceSettings
 from lightdome.models.rig_config import RigConfig
 from lightdome.models.scene import Scene
 
@@ -573,7 +573,7 @@ def run_dome(settings: DomeSettings, ready_file: str | None = None) -> None:
             tmp.replace(ready_file)
         print(f"lightdome sim dome: {json.dumps(info)}", flush=True)
         app = create_app(settings, world)
-        server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+        server = uvicorn.Server(uvicorn.Config(app, log_level="warning", timeout_keep_alive=KEEP_ALIVE_S))
         server.run(sockets=[sock])
     except SystemExit as exc:
         if exc.code not in (0, None):

@@ -53,7 +53,8 @@ def register(app: typer.Typer) -> None:
             settings = GatewaySettings(**kw)
         except ValueError as exc:
             raise typer.BadParameter(str(exc)) from exc
-        uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False)
+        from lightdome.common.settings import KEEP_ALIVE_S
+        uvicorn.run(create_app(settings), host=host, port=port, log_level="info", access_log=False, timeout_keep_alive=KEEP_ALIVE_S)
 
     @app.command("up")
     def up_cmd(

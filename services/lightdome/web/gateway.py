@@ -125,7 +125,8 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         # Pool limits generous enough for several long-lived SSE streams plus ordinary calls.
         app.state.client = httpx.AsyncClient(
             timeout=httpx.Timeout(settings.read_timeout_s, connect=settings.connect_timeout_s),
-            limits=httpx.Limits(max_connections=200, max_keepalive_connections=20),
+            # idle connections are dropped after 15 s, before the backends' keep-alive (KEEP_ALIVE_S, 30 s) ends
+            limits=httpx.Limits(max_connections=200, max_keepalive_connections=20, keepalive_expiry=15.0),
             follow_redirects=False)
         try:
             yield
@@ -210,16 +211,16 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         scene = body.scene or settings.scene
         if scene is None:
             return _error(422, "no scene given and the gateway has no default scene (--scene)")
-        try:
-            validate_name(scene, "scene")
-        except ValueError as exc:
-            return _error(422, str(exc))
+        scene_arg = truth_scenes(settings.scene).get(scene)
+        if scene_arg is None:  # never a path: the answer must not tell which files the gateway can see
+            return _error(422, f"unknown scene {scene!r}: use one of "
+                               f"{', '.join(sorted(truth_scenes(settings.scene)))}")
         if truth_lock.locked():
             return JSONResponse({"detail": "a ground-truth render is already running; retry shortly"},
                                 status_code=503, headers={"Retry-After": "1"})
         async with truth_lock:
             t0 = time.perf_counter()
-            result = await _run_truth(settings, scene, body.request, alpha)
+            result = await _run_truth(settings, scene_arg, body.request, alpha)
             metrics.truth_seconds.observe(time.perf_counter() - t0)
         return result
 
@@ -315,21 +316,41 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         # SSE streams stay open as long as the browser listens: no read timeout for them.
         timeout = httpx.Timeout(None if streaming else settings.read_timeout_s,
                                 connect=settings.connect_timeout_s)
-        upstream = client.build_request(request.method, f"{base}/{path}", params=request.query_params,
-                                        headers=headers, content=await request.body(), timeout=timeout)
-        t0 = time.perf_counter()
+        body = await request.body()
         try:
-            resp = await client.send(upstream, stream=True)
-        except httpx.ConnectError as exc:
-            metrics.upstream_errors.labels(backend, "unreachable").inc()
-            return _error(502, f"the {backend} service is not reachable at {base} ({exc.__class__.__name__}); "
-                               "is it running?", backend)
-        except httpx.TimeoutException:
-            metrics.upstream_errors.labels(backend, "timeout").inc()
-            return _error(504, f"the {backend} service at {base} did not answer in time", backend)
-        except httpx.HTTPError as exc:
-            metrics.upstream_errors.labels(backend, "protocol").inc()
-            return _error(502, f"the {backend} service at {base} failed: {exc!r}", backend)
+            upstream = client.build_request(request.method, f"{base}/{path}", params=request.query_params,
+                                            headers=headers, content=body, timeout=timeout)
+        except httpx.InvalidURL as exc:  # e.g. a NUL (%00) in the path
+            return _error(400, f"invalid path /api/{backend}/{path!r}: {exc}", backend)
+        t0 = time.perf_counter()
+        # A kept-alive connection the backend closed as we sent on it: an idempotent request goes again once.
+        attempts = 2 if request.method in ("GET", "HEAD") else 1
+        for attempt in range(1, attempts + 1):
+            try:
+                resp = await client.send(upstream, stream=True)
+                break
+            except (httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError) as exc:
+                kind = "protocol"
+                err = exc
+            except httpx.ConnectError as exc:
+                kind, err = "unreachable", exc
+            except httpx.TimeoutException as exc:
+                kind, err = "timeout", exc
+            except httpx.HTTPError as exc:
+                kind, err = "protocol", exc
+            retry = kind == "protocol" and attempt < attempts
+            log.warning("upstream error", extra={"fields": {
+                "backend": backend, "method": request.method, "path": f"/{path}", "kind": kind,
+                "error": repr(err), "attempt": attempt, "retrying": retry}})
+            metrics.upstream_errors.labels(backend, kind).inc()
+            if retry:
+                continue
+            if kind == "unreachable":
+                return _error(502, f"the {backend} service is not reachable at {base} "
+                                   f"({err.__class__.__name__}); is it running?", backend)
+            if kind == "timeout":
+                return _error(504, f"the {backend} service at {base} did not answer in time", backend)
+            return _error(502, f"the {backend} service at {base} failed: {err!r}", backend)
         elapsed = time.perf_counter() - t0
         metrics.latency.labels(backend).observe(elapsed)
         metrics.requests.labels(backend, str(resp.status_code)).inc()
@@ -351,7 +372,8 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
                 yield chunk
         except httpx.HTTPError as exc:  # the backend died mid-stream: end the stream, the client reconnects
             metrics.upstream_errors.labels(backend, "stream_broken").inc()
-            log.warning("stream from %s broke: %r", backend, exc)
+            log.warning("upstream error", extra={"fields": {"backend": backend, "kind": "stream_broken",
+                                                            "error": repr(exc)}})
 
     @app.api_route("/api/{rest:path}", methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
                    include_in_schema=False)
@@ -370,6 +392,18 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         log.warning("dashboard files not found at %s; serving the API only", static_dir)
 
     return app
+
+
+def truth_scenes(configured: str | None) -> dict[str, str]:
+    """Scenes ``/api/truth`` renders: name -> the ``--scene`` argument. The built-ins, the scene files shipped
+    with the package (by their absolute path) and the gateway's own ``--scene``; nothing else."""
+    from lightdome.sim.scenes import BUILTINS, SCENE_FILES
+
+    out = {name: name for name in BUILTINS}
+    out.update({p.stem: str(p) for p in sorted(SCENE_FILES.glob("*.yaml"))})
+    if configured:
+        out.setdefault(configured, configured)
+    return out
 
 
 def job_request_for(session: dict, out: str, scan: str, params: dict | None) -> dict:
