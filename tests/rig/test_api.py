@@ -57,6 +57,39 @@ def test_bad_input_is_a_4xx_that_says_what_is_wrong(rig):
     assert rig.post("/v1/plans/estimate", {"plan": {"grid": {"alpha": {"start": 0, "stop": 10,
                                                                         "step": -1}}}}).status_code == 422
     assert rig.client.get("/v1/status", params={"wait": 99}).status_code == 422
+    # fuzzed inputs that used to be 500s: a step so small the value count overflows
+    r = rig.post("/v1/plans/estimate", {"plan": {"grid": {"alpha": {"start": 0, "stop": 1, "step": 2.2e-311}}}})
+    assert r.status_code == 422 and "more than 20000 values" in r.text
+    r = rig.post("/v1/plans/estimate", {"plan": {"poses": [{"alpha": 0}] * 20_001}})
+    assert r.status_code == 422 and "20000" in r.text
+
+
+def test_estimate_needs_the_token_and_is_linear_in_the_pose_count(rig, monkeypatch):
+    import random
+
+    import lightdome.models.plan as plan_mod
+
+    plan = {"poses": [{"alpha": random.uniform(-170, 170), "beta": random.uniform(0, 60),
+                       "lambda": random.uniform(20, 70)} for _ in range(4320)]}
+    r = rig.post("/v1/plans/estimate", {"plan": plan}, auth=False)
+    assert r.status_code == 401
+    calls = [0]
+    real = plan_mod.move_time
+
+    def counted(*a):
+        calls[0] += 1
+        return real(*a)
+
+    monkeypatch.setattr(plan_mod, "move_time", counted)
+    r = rig.post("/v1/plans/estimate", {"plan": plan})
+    assert r.status_code == 200 and r.json()["frames"] == 4320
+    assert calls[0] <= 2 * 4320  # was n²/2 move-time evaluations (46 s of CPU for 4,320 poses)
+    # a built-in plan's estimate is open (the dashboard shows it before any action) and cached
+    a = rig.client.get("/v1/plans/paper-72/estimate")
+    assert a.status_code == 200 and a.json()["frames"] == 72
+    before = calls[0]
+    assert rig.client.get("/v1/plans/paper-72/estimate").json() == a.json() and calls[0] == before
+    assert rig.client.get("/v1/plans/no-such/estimate").status_code == 404
 
 
 def test_servo_states_jog_torque_and_estimate(rig):

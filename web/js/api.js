@@ -1,8 +1,9 @@
 // Talking to the gateway: JSON calls, the token prompt, live streams that reconnect by themselves.
 //
 // Every backend is reached through this origin: /api/rig/..., /api/jobs/..., /api/render/...
-// Reading needs no token. Actions (anything that moves hardware or changes data) send the bearer token
-// kept in sessionStorage; when there is none, or the service answers 401, the token dialog asks once.
+// Reading needs no token. Actions (anything that moves hardware, changes data or costs CPU: renders, truths,
+// estimates of inline plans; every non-GET request) send the bearer token kept in sessionStorage; when there
+// is none, or the service answers 401, the token dialog asks once.
 
 const TOKEN_KEY = "lightdome.token";
 
@@ -94,7 +95,8 @@ export async function call(service, path, opts = {}) {
     const headers = { Accept: "application/json" };
     if (opts.body !== undefined) headers["Content-Type"] = "application/json";
     const tok = getToken();
-    if (tok && opts.action) headers.Authorization = `Bearer ${tok}`;
+    // every non-GET request needs the token at the services (the gateway's Guard checks it first)
+    if (tok && (opts.action || method !== "GET")) headers.Authorization = `Bearer ${tok}`;
     return fetch(url, {
       method, headers, signal: opts.signal,
       body: opts.body !== undefined ? JSON.stringify(opts.body) : undefined,

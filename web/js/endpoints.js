@@ -10,7 +10,8 @@ export const RIG = {
   reboot: "/v1/reboot",              // POST {axes: [axis]}
   rig: "/v1/rig",                    // rig configuration (axes with soft limits), estop, active session
   plans: "/v1/plans",                // GET: built-in plans, {name: description}
-  estimate: "/v1/plans/estimate",    // POST {plan} -> PlanEstimate {frames, total_s, ...}
+  estimate: "/v1/plans/estimate",    // POST {plan} -> PlanEstimate {frames, total_s, ...}; token (inline plans)
+  planEstimate: (name) => `/v1/plans/${encodeURIComponent(name)}/estimate`, // GET, built-in plan, no token
   scenes: "/v1/scenes",              // GET: built-in scenes (sim mode)
   sessions: "/v1/sessions",          // GET list, POST {name, plan}
   events: "/v1/events",              // SSE: progress | state | servos | fault | estop

@@ -148,9 +148,21 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
         except KeyError as exc:
             raise NotFound(str(exc.args[0])) from exc
 
+    builtin_estimates: dict[str, PlanEstimate] = {}
+
+    @app.get("/v1/plans/{name}/estimate", tags=["plans"])
+    def builtin_estimate(name: str) -> PlanEstimate:
+        """Frame count and modelled duration of a built-in plan on this rig: computed once, then cached, so it
+        needs no token (the dashboard shows it before the first action)."""
+        if name not in builtin_estimates:
+            c = ctl()
+            builtin_estimates[name] = estimate_plan(c.resolve_plan(name), c.config)
+        return builtin_estimates[name]
+
     @app.post("/v1/plans/estimate", tags=["plans"], dependencies=[auth])
     def estimate(req: PlanRequest) -> PlanEstimate:
-        """Frame count and modelled duration of a plan (built-in name or inline) on this rig."""
+        """Frame count and modelled duration of a plan (built-in name or inline, at most 20,000 poses) on this
+        rig. Needs the token: ordering an inline plan costs CPU (linear in the pose count above 400 poses)."""
         c = ctl()
         p = c.resolve_plan(req.plan)
         return estimate_plan(p, c.config)

@@ -68,7 +68,9 @@ export function mount(main, ctx) {
     const seq = ++estimateSeq;
     try {
       const plan = planBody();
-      const est = await call("rig", RIG.estimate, { body: { plan } });
+      // a built-in plan's estimate is cached by the rig and open; an inline plan's costs CPU: the token
+      const est = typeof plan === "string" ? await call("rig", RIG.planEstimate(plan))
+        : await call("rig", RIG.estimate, { body: { plan }, action: true });
       if (seq !== estimateSeq) return;
       const frames = est.frames ?? est.n_frames ?? est.frame_count;
       const dur = est.total_s ?? est.duration_s;

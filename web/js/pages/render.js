@@ -142,7 +142,7 @@ export function mount(main, ctx, args) {
 
   /** POST `body` to `url`; the PNG decoded exactly (png.js) and the coverage header. */
   async function fetchPng(url, body) {
-    const resp = await call("", url, { body, raw: true, action: false });
+    const resp = await call("", url, { body, raw: true, action: true }); // renders and truths cost CPU: token
     const blob = await resp.blob();
     return { blob, png: await decodePng(blob), coverage: parseCoverage(resp.headers.get(COVERAGE_HEADER)) };
   }
