@@ -17,6 +17,8 @@ x-lightdome: &lightdome
   env_file: deploy/lightdome.env
   environment: &env
     LIGHTDOME_REDIS_URL: redis://redis:6379/0
+    # the names the services reach each other by (every service's Guard answers only its Host names)
+    LIGHTDOME_ALLOWED_HOSTS: rig,jobs,render,web
   restart: unless-stopped
   init: true
   stop_grace_period: 20s

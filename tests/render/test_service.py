@@ -92,6 +92,10 @@ def _read_exr(data: bytes) -> np.ndarray:
     (lambda b: b["lights"].clear(), 422, "lights"),
     (lambda b: b["lights"][0].update(position=[0, 0, 1]), 422, "exactly one"),
     (lambda b: b["camera"].update(look_at=b["camera"]["position"]), 422, "coincide"),
+    # fuzzed: coordinates near 1e300 overflowed the model's checks and failed in the camera model (500)
+    (lambda b: b["camera"].update(position=[1e300, 0, 0]), 422, "less than or equal to 1000000"),
+    (lambda b: b["camera"].update(look_at=[0, 0, -1e300]), 422, "greater than or equal to -1000000"),
+    (lambda b: b["lights"][0].update(direction=[1e-300, 0, 0]), 422, "zero vector"),
 ])
 def test_bad_requests_say_what_is_wrong(client, change, status, words):
     body = json.loads(json.dumps(BODY))
@@ -265,3 +269,12 @@ def test_coverage_header_without_captured_positions(client):
     body["camera"]["up"] = [0.0, 0.0, -1.0]
     cov = _coverage(client.post("/v1/objects/cyl/renders", json=body).headers["x-lightdome-coverage"])
     assert float(cov["view"]) > 80.0 and cov["outside"] == "true"
+
+
+def test_renders_need_the_token_when_the_service_has_one(stores_dir):
+    app = create_app(RenderSettings(stores_dir=str(stores_dir), token="r-token"))
+    with TestClient(app) as c:
+        assert c.post("/v1/objects/cyl/renders", json=BODY).status_code == 401
+        assert c.get("/v1/objects").status_code == 200  # reading stays open
+        r = c.post("/v1/objects/cyl/renders", json=BODY, headers={"Authorization": "Bearer r-token"})
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png"

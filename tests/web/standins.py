@@ -213,7 +213,13 @@ def rig_router(world: World, auth) -> APIRouter:
             raise HTTPException(422, "plan: an inline plan needs a non-empty 'poses' list")
         return len(poses)
 
-    @r.post("/v1/plans/estimate")
+    @r.get("/v1/plans/{name}/estimate")
+    def builtin_estimate(name: str):
+        if name not in PLANS:
+            raise HTTPException(404, f"unknown plan {name!r}; built-ins: {', '.join(PLANS)}")
+        return estimate(Estimate(plan=name))
+
+    @r.post("/v1/plans/estimate", dependencies=[Depends(auth)])
     def estimate(req: Estimate):
         n = frames_of(req.plan)
         return {"plan": req.plan if isinstance(req.plan, str) else "custom", "frames": n, "backgrounds": 1,

@@ -51,6 +51,12 @@ def give_token(page, token):
     expect(dialog).to_be_hidden()
 
 
+def use_token(page, stack):
+    """Open the dashboard with the token already in this tab's sessionStorage (as after a prompt)."""
+    page.goto("/")
+    page.evaluate(f"sessionStorage.setItem('lightdome.token', {stack.token!r})")
+
+
 def start_capture(page, token, plan: str, n_frames: int, name: str) -> None:
     """Start a session from the capture view; its first action asks for the token."""
     page.goto("/#/capture")
@@ -350,8 +356,10 @@ def _shown_pair(page, stack):
 
     req = page.evaluate("window.lightdomeRender.shown()")
     oid = page.locator("#render-object").input_value()
-    r = httpx.post(f"{stack.web}/api/render/v1/objects/{oid}/renders?alpha=true", json=req, timeout=30)
-    t = httpx.post(f"{stack.web}/api/truth?alpha=true", json={"scene": "can", "request": req}, timeout=60)
+    r = httpx.post(f"{stack.web}/api/render/v1/objects/{oid}/renders?alpha=true", json=req, timeout=30,
+                   headers={"Authorization": f"Bearer {stack.token}"})
+    t = httpx.post(f"{stack.web}/api/truth?alpha=true", json={"scene": "can", "request": req}, timeout=60,
+                   headers={"Authorization": f"Bearer {stack.token}"})
     assert r.status_code == 200 and t.status_code == 200
     return metric.decode(r.content), metric.decode(t.content), r.headers
 
@@ -360,6 +368,7 @@ def test_render_page_shows_object_psnr_of_the_pair_on_show(page, stack, artifact
     from tests.web import metric
 
     make_object(stack, "obj1")
+    use_token(page, stack)  # renders and truths cost CPU: they need the token
     page.goto("/#/render/obj1")
     psnr = page.locator("#psnr")
     expect(psnr).to_contain_text("Object PSNR", timeout=30_000)
@@ -385,6 +394,7 @@ def test_render_page_shows_object_psnr_of_the_pair_on_show(page, stack, artifact
 
 def test_render_page_warns_for_a_lamp_outside_the_coverage(page, stack, artifacts_dir):
     make_object(stack, "obj2")
+    use_token(page, stack)  # renders and truths cost CPU: they need the token
     page.goto("/#/render/obj2")
     cov = page.locator("#coverage")
     expect(cov).to_have_attribute("data-outside", "false", timeout=30_000)
@@ -401,6 +411,7 @@ def test_render_page_warns_for_a_lamp_outside_the_coverage(page, stack, artifact
 
 def test_render_failure_clears_the_scores(page, stack, artifacts_dir):
     make_object(stack, "obj3")
+    use_token(page, stack)  # renders and truths cost CPU: they need the token
     page.goto("/#/render/obj3")
     psnr = page.locator("#psnr")
     expect(psnr).to_have_attribute("data-psnr", re.compile(r"\d"), timeout=30_000)
