@@ -178,3 +178,24 @@ def test_content_length_over_limit_refused_at_once(server):
     url, counter = server
     r = httpx.post(url + "/raw", content=b"x" * ((1 << 20) + 1), headers=AUTH, timeout=30)
     assert r.status_code == 413 and counter.calls == 0
+
+
+def test_a_refused_body_does_not_stay_in_memory(server):
+    """The exception that stops an over-limit read is in a reference cycle with the frame holding the chunks
+    read so far; the Guard collects it at once instead of leaving up to the limit per refusal to a later full
+    collection (the render service grew 96 MB per refused upload before)."""
+    import gc
+
+    from lightdome.common.security import BodyTooLarge
+
+    url, counter = server
+    gc.disable()
+    try:
+        r = httpx.post(url + "/move", content=_chunks([0]), headers=AUTH, timeout=30)  # FastAPI parses the body
+        assert r.status_code == 413 and counter.received > 0
+        held = [o for o in gc.get_objects() if isinstance(o, BodyTooLarge)
+                or (isinstance(o, list) and len(o) > 4 and all(isinstance(x, bytes) for x in o)
+                    and sum(map(len, o)) > 256 * 1024)]
+        assert not held
+    finally:
+        gc.enable()

@@ -5,6 +5,7 @@ the routes so their OpenAPI documents say which need the token."""
 
 from __future__ import annotations
 
+import gc
 import re
 import secrets
 import socket
@@ -192,6 +193,11 @@ class Guard:
         if state["over"] and not state["started"]:
             state["started"] = True
             await too_large(scope, _nothing, send)
+        if state["over"]:
+            # The exception that stopped the read sits in a reference cycle (its traceback holds the frame that
+            # gathered up to the limit in chunks): collect it now, or each refused body stays in memory until
+            # a full collection happens to run (measured: +96 MB per refused 300 MiB upload to the render service).
+            gc.collect()
 
 
 async def _nothing():
