@@ -61,12 +61,20 @@ LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 
 def allowed_host_names(bind_host: str | None, extra=()) -> frozenset[str]:
     """The Host names a service answers: 127.0.0.1, localhost, ::1, the bind host and ``extra``
-    (``LIGHTDOME_ALLOWED_HOSTS``; ``*`` allows any). A wildcard bind (0.0.0.0, ::) adds this machine's name."""
+    (``LIGHTDOME_ALLOWED_HOSTS``; ``*`` allows any). A wildcard bind (0.0.0.0, ::) adds this machine's name
+    and the addresses it resolves to; any other name or address (a LAN address the name does not resolve to,
+    a DNS alias) must be listed."""
     names = {*LOCAL_HOSTS, *(h.strip().lower() for h in extra if h.strip())}
     if bind_host:
         names.add(bind_host.lower())
-        if bind_host in ("0.0.0.0", "::"):
-            names.add(socket.gethostname().lower())
+        if bind_host in ("0.0.0.0", "::"):  # this machine's name and the addresses it resolves to
+            host = socket.gethostname()
+            names.add(host.lower())
+            try:
+                name, aliases, addresses = socket.gethostbyname_ex(host)
+                names.update(x.lower() for x in (name, *aliases, *addresses))
+            except OSError:
+                pass
     return frozenset(names)
 
 
