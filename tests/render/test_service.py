@@ -92,6 +92,10 @@ def _read_exr(data: bytes) -> np.ndarray:
     (lambda b: b["lights"].clear(), 422, "lights"),
     (lambda b: b["lights"][0].update(position=[0, 0, 1]), 422, "exactly one"),
     (lambda b: b["camera"].update(look_at=b["camera"]["position"]), 422, "coincide"),
+    # fuzzed: coordinates near 1e300 overflowed the model's checks and failed in the camera model (500)
+    (lambda b: b["camera"].update(position=[1e300, 0, 0]), 422, "less than or equal to 1000000"),
+    (lambda b: b["camera"].update(look_at=[0, 0, -1e300]), 422, "greater than or equal to -1000000"),
+    (lambda b: b["lights"][0].update(direction=[1e-300, 0, 0]), 422, "zero vector"),
 ])
 def test_bad_requests_say_what_is_wrong(client, change, status, words):
     body = json.loads(json.dumps(BODY))
@@ -304,3 +308,12 @@ def test_damaged_stores_are_named_in_the_listing_and_never_500(stores_dir, tmp_p
         objs = {o["id"]: o for o in c.get("/v1/objects").json()["objects"]}
         assert objs["truncated"]["status"] == "damaged" and "pca/basis" in objs["truncated"]["reason"]
         assert c.get("/v1/objects/garbage").status_code == 409
+
+
+def test_renders_need_the_token_when_the_service_has_one(stores_dir):
+    app = create_app(RenderSettings(stores_dir=str(stores_dir), token="r-token"))
+    with TestClient(app) as c:
+        assert c.post("/v1/objects/cyl/renders", json=BODY).status_code == 401
+        assert c.get("/v1/objects").status_code == 200  # reading stays open
+        r = c.post("/v1/objects/cyl/renders", json=BODY, headers={"Authorization": "Bearer r-token"})
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png"

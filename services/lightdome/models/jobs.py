@@ -115,6 +115,13 @@ class JobRequest(BaseModel):
                                              "is complete. A capture store is never replaced")
     params: PipelineParams = Field(default_factory=PipelineParams)
 
+    @field_validator("capture", "scan", "out")
+    @classmethod
+    def _no_control_characters(cls, v: str) -> str:
+        if any(ord(ch) < 32 or ord(ch) == 127 for ch in v):  # a NUL byte fails deep in os/zarr calls
+            raise ValueError("paths and URLs must not contain NUL or other control characters")
+        return v
+
 
 class JobStatus(BaseModel):
     """One-call status of a job."""

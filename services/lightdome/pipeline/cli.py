@@ -221,7 +221,9 @@ def register(app: typer.Typer) -> None:
             if value:
                 update[key] = str(Path(value).resolve())
         s = _settings(redis, broker, prefix).model_copy(update=update)
-        uvicorn.run(create_app(s), host=host, port=port)
+        from lightdome.common.settings import KEEP_ALIVE_S
+
+        uvicorn.run(create_app(s), host=host, port=port, timeout_keep_alive=KEEP_ALIVE_S)
 
 
 def _check_out(capture: str, out: str, replace: bool) -> None:

@@ -15,7 +15,7 @@ from pydantic import Field
 from sse_starlette.sse import EventSourceResponse
 
 from lightdome.common.observability import Delegate, instrument
-from lightdome.common.security import BodySizeLimit, token_dependency
+from lightdome.common.security import install_guard, token_dependency
 from lightdome.common.settings import ServiceSettings
 from lightdome.hardware.errors import BusError, MoveTimeout, SoftLimitError
 from lightdome.hardware.protocols import HardwareError
@@ -72,7 +72,7 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
 
     app = FastAPI(title="lightdome rig", version="1",
                   description="Rig controller: servos, camera, scanner and capture sessions.", lifespan=lifespan)
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
     # /metrics: request metrics plus the controller's own (frames, moves, sessions), once it has started
     registry = instrument(app, "rig")
     registry.register(Delegate(lambda: holder["ctl"].metrics.registry if "ctl" in holder else None))
@@ -164,10 +164,23 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
         except KeyError as exc:
             raise NotFound(str(exc.args[0])) from exc
 
-    @app.post("/v1/plans/estimate", tags=["plans"], response_model=PlanEstimate,
-              responses=error_responses(404, 422, e404="no built-in plan of that name"))
+    builtin_estimates: dict[str, PlanEstimate] = {}
+
+    @app.get("/v1/plans/{name}/estimate", tags=["plans"], response_model=PlanEstimate,
+             responses=error_responses(404, e404="no built-in plan of that name"))
+    def builtin_estimate(name: str) -> PlanEstimate:
+        """Frame count and modelled duration of a built-in plan on this rig: computed once, then cached, so it
+        needs no token (the dashboard shows it before the first action)."""
+        if name not in builtin_estimates:
+            c = ctl()
+            builtin_estimates[name] = estimate_plan(c.resolve_plan(name), c.config)
+        return builtin_estimates[name]
+
+    @app.post("/v1/plans/estimate", tags=["plans"], response_model=PlanEstimate, dependencies=[auth],
+              responses=error_responses(401, 404, 422, e404="no built-in plan of that name"))
     def estimate(req: PlanRequest) -> PlanEstimate:
-        """Frame count and modelled duration of a plan (built-in name or inline) on this rig."""
+        """Frame count and modelled duration of a plan (built-in name or inline, at most 20,000 poses) on this
+        rig. Needs the token: ordering an inline plan costs CPU (linear in the pose count above 400 poses)."""
         c = ctl()
         p = c.resolve_plan(req.plan)
         return estimate_plan(p, c.config)
