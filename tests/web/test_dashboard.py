@@ -415,10 +415,11 @@ def test_render_failure_clears_the_scores(page, stack, artifacts_dir):
     page.goto("/#/render/obj3")
     psnr = page.locator("#psnr")
     expect(psnr).to_have_attribute("data-psnr", re.compile(r"\d"), timeout=30_000)
+    # (a 503 is a queue: the page retries it; a 502 is a failure)
     page.route("**/renders*", lambda route: route.fulfill(
-        status=503, content_type="application/json", body='{"detail": "render service is busy; retry later"}'))
+        status=502, content_type="application/json", body='{"detail": "render service is unreachable"}'))
     page.fill("#slider-bend", "20")
-    expect(page.locator("#render-status")).to_contain_text("busy")
+    expect(page.locator("#render-status")).to_contain_text("unreachable")
     expect(psnr).to_have_text("No comparison: the render failed.")
     assert psnr.get_attribute("data-psnr") is None
     expect(page.locator("#psnr-frame")).to_have_text("")
@@ -428,3 +429,23 @@ def test_render_failure_clears_the_scores(page, stack, artifacts_dir):
     page.unroute("**/renders*")
     page.fill("#slider-bend", "25")
     expect(psnr).to_have_attribute("data-psnr", re.compile(r"\d"), timeout=30_000)
+
+
+def test_a_busy_render_is_retried_not_shown_as_a_failure(page, stack):
+    """503 (the render queue or the truth renderer busy) is retried after a pause; the pair is then scored."""
+    make_object(stack, "obj5")
+    use_token(page, stack)
+    calls = {"n": 0}
+
+    def busy_once(route):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            route.fulfill(status=503, content_type="application/json", headers={"Retry-After": "1"},
+                          body='{"detail": "render queue full; retry shortly"}')
+        else:
+            route.continue_()
+
+    page.route("**/renders*", busy_once)
+    page.goto("/#/render/obj5")
+    expect(page.locator("#psnr")).to_have_attribute("data-psnr", re.compile(r"\d"), timeout=30_000)
+    assert calls["n"] >= 2

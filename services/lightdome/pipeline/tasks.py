@@ -79,6 +79,10 @@ def _guarded(task, spec: dict, job_id: str, board_url: str, prefix: str, stage: 
     """Run one stage for a job: cancellation, progress, failure bookkeeping, retries. A job that fails or
     is cancelled marks its own partial store so (``stages.mark_work``); the store at ``out`` is untouched."""
     board = open_board(board_url, prefix)
+    if not _same_attempt(board, job_id, spec):
+        # a task of an earlier attempt (say the chord body of a cancelled run, fired after the retry reset
+        # the board): it must neither wait for nor count the new attempt's blocks
+        raise Ignore()
     if board.is_cancelled(job_id):
         stages.mark_work(spec, "cancelled", "the job was cancelled")
         raise Ignore()
@@ -105,6 +109,12 @@ def _guarded(task, spec: dict, job_id: str, board_url: str, prefix: str, stage: 
     except Exception as exc:
         fail(f"{stage}: {type(exc).__name__}: {exc}")
         raise
+
+
+def _same_attempt(board, job_id: str, spec: dict) -> bool:
+    """Whether ``spec`` belongs to the job's current attempt (a retry starts a new one)."""
+    rec = board.get(job_id)
+    return not rec or rec.get("attempt", 1) == spec.get("attempt", 1)
 
 
 def _already_past(rec: dict | None, stage: str) -> bool:
@@ -154,7 +164,8 @@ def _register(app: Celery) -> None:
                 board.block_done(job_id, block)
                 return {"block": block, "patches": 0, "skipped": True}
             out = stages.run_block(spec, block)
-            board.block_done(job_id, block)
+            if _same_attempt(board, job_id, spec):  # a retry may have reset the board while this ran
+                board.block_done(job_id, block)
             return {"block": block, "patches": out.get("patches", 0)}
         return _guarded(self, spec, job_id, board_url, prefix, "blocks", work)
 
@@ -205,6 +216,7 @@ def submit(app: Celery, board: JobBoard, spec: dict, job_id: str | None = None) 
     spec = stages.with_work_path(request, job_id)
     if board.get(job_id) is None:
         board.create(job_id, request, stages.n_blocks_of(spec["params"]))
+    spec["attempt"] = board.get(job_id).get("attempt", 1)  # tasks of another attempt are dropped (_guarded)
     canvas = job_canvas(app, spec, job_id, settings.board_url, settings.prefix)
     _send_with_queue_race_retry(canvas)
     return job_id

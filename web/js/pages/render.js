@@ -6,11 +6,13 @@
 // image and the scores computed here from the two RGBA PNGs (web/js/metrics.js): object-pixel PSNR and
 // SSIM over the object's box first, whole-frame PSNR as a secondary figure. The render service's
 // X-Lightdome-Coverage header says whether the camera or a lamp lies outside the captured directions.
-import { call, fmtNum, h, showError } from "../api.js";
+import { ApiError, call, fmtNum, h, showError } from "../api.js";
 import { COVERAGE_HEADER, GATEWAY, RENDER, api } from "../endpoints.js";
 import { drawDifference, scores } from "../metrics.js";
 import { decodePng } from "../png.js";
 import { objectId } from "./objects.js";
+
+const BUSY_RETRIES = 4; // 503 answers (render queue or truth renderer busy) retried after 1, 2, 3, 4 s
 
 const SLIDERS = [
   ["bend", "Bend", -90, 90, 0, "°"],
@@ -142,7 +144,19 @@ export function mount(main, ctx, args) {
 
   /** POST `body` to `url`; the PNG decoded exactly (png.js) and the coverage header. */
   async function fetchPng(url, body) {
-    const resp = await call("", url, { body, raw: true, action: true }); // renders and truths cost CPU: token
+    // renders and truths cost CPU: token. A busy service answers 503 ("retry shortly"): wait and retry a
+    // few times rather than show an error for what is only a queue
+    let resp;
+    for (let attempt = 0; ; attempt++) {
+      try {
+        resp = await call("", url, { body, raw: true, action: true });
+        break;
+      } catch (e) {
+        if (!(e instanceof ApiError) || e.status !== 503 || attempt >= BUSY_RETRIES) throw e;
+        status.textContent = "Busy: retrying…";
+        await new Promise((r) => setTimeout(r, 1000 * (attempt + 1)));
+      }
+    }
     const blob = await resp.blob();
     return { blob, png: await decodePng(blob), coverage: parseCoverage(resp.headers.get(COVERAGE_HEADER)) };
   }
