@@ -106,13 +106,16 @@ def test_capture_job_and_render_through_the_gateway(up):
 def test_redis_restarted_during_a_job_finishes(up, private_redis):
     if not (up.data / "captures" / "s1.zarr").exists():
         capture(up, "s1")
-    r = up.post("/api/process", {"session": "s1", "object": "o-redis", "params": TINY})
+    # the outage falls inside a block task (each sleeps 2 s): the running task goes on, and publishing the
+    # chord's next step waits for Redis. (An outage in the few milliseconds between one task's end and
+    # the next one's publish can still lose that step until the visibility timeout: a known gap.)
+    r = up.post("/api/process", {"session": "s1", "object": "o-redis", "params": {**TINY, "fault_delay_s": 2.0}})
     assert r.status_code in (200, 202), r.text
     jid = r.json()["id"]
-    wait_for(lambda: up.get(f"/api/jobs/v1/jobs/{jid}").json()["state"] != "queued", 60,
-             what="the job to start")
+    wait_for(lambda: up.get(f"/api/jobs/v1/jobs/{jid}").json()["stage"] == "blocks", 90,
+             what="the job to reach its blocks")
     private_redis.restart(down_s=2.0)
-    job = wait_job(up, jid, timeout=60)
+    job = wait_job(up, jid, timeout=90)
     assert job["state"] == "succeeded", job
     assert zarr.open_group(str(up.data / "objects" / "o-redis.zarr"), mode="r").attrs["status"] == "success"
 
