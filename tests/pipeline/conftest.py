@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import subprocess
@@ -88,3 +89,13 @@ def workers(redis_url, key_prefix, artifacts_dir):
     keys = list(r.scan_iter(f"{key_prefix}*"))
     if keys:
         r.delete(*keys)
+
+
+def digest(path) -> str:
+    """SHA-256 of every file name and content below ``path``: a store byte for byte."""
+    h = hashlib.sha256()
+    for root, _, files in sorted(os.walk(path)):
+        for f in sorted(files):
+            h.update(f.encode())
+            h.update(Path(root, f).read_bytes())
+    return h.hexdigest()

@@ -3,8 +3,6 @@ bad input, and the job API."""
 
 from __future__ import annotations
 
-import hashlib
-import os
 import shutil
 import signal
 from pathlib import Path
@@ -19,21 +17,13 @@ from lightdome.pipeline import stages
 from lightdome.pipeline.board import open_board
 from lightdome.pipeline.settings import PipelineSettings
 from tests.conftest import wait_for
-from tests.pipeline.conftest import SMALL
+from tests.pipeline.conftest import SMALL, digest
 
 
 def _arrays(url: str) -> dict[str, np.ndarray]:
     g = zarr.open_group(url, mode="r")
     return {name: np.asarray(a[...]) for name, a in g.members(max_depth=None) if isinstance(a, zarr.Array)}
 
-
-def _digest(path: str) -> str:
-    h = hashlib.sha256()
-    for root, _, files in sorted(os.walk(path)):
-        for f in sorted(files):
-            h.update(f.encode())
-            h.update(Path(root, f).read_bytes())
-    return h.hexdigest()
 
 
 def _spec(cap: dict, out: Path, **params) -> dict:
@@ -50,7 +40,7 @@ def test_killed_worker_job_finishes_and_equals_uninterrupted_run(synth_capture, 
     settings = PipelineSettings(redis_url=redis_url, prefix=key_prefix, visibility_timeout_s=15)
     app = make_celery(settings)
     board = open_board(settings.board_url, key_prefix)
-    before = _digest(synth_capture["capture"])
+    before = digest(synth_capture["capture"])
     (w0,) = workers(1)
     killed = submit(app, board, _spec(synth_capture, tmp_path / "killed.zarr", fault_delay_s=1.0))
     wait_for(lambda: board.get(killed)["blocks_done"] >= 1, 120, what="the first block of the chord")
@@ -66,7 +56,7 @@ def test_killed_worker_job_finishes_and_equals_uninterrupted_run(synth_capture, 
     assert a.keys() == b.keys()
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
-    assert _digest(synth_capture["capture"]) == before  # the capture is only read
+    assert digest(synth_capture["capture"]) == before  # the capture is only read
     kinds = {e["kind"] for e in board.events(killed)}
     assert {"state", "stage", "block"} <= kinds
 
@@ -75,7 +65,7 @@ def test_bad_input_fails_with_a_clear_reason_and_leaves_the_capture(synth_captur
     cap = tmp_path / "cap.zarr"
     shutil.copytree(synth_capture["capture"], cap)
     scan = synth_capture["scan"]
-    before = _digest(str(cap))
+    before = digest(str(cap))
     # a scan that is not a mesh, and an empty one
     notmesh = tmp_path / "notmesh.ply"
     notmesh.write_text("this is not a PLY file\n")
@@ -94,7 +84,7 @@ def test_bad_input_fails_with_a_clear_reason_and_leaves_the_capture(synth_captur
     with pytest.raises(stages.JobInputError, match="scene"):
         stages.prepare({"capture": str(cap), "scan": str(other), "out": str(tmp_path / "o.zarr"),
                         "params": PipelineParams().model_dump()})
-    assert _digest(str(cap)) == before
+    assert digest(str(cap)) == before
     # a capture with missing frames
     g = zarr.open_group(str(cap), mode="r+")
     g["written"][3] = False

@@ -4,7 +4,6 @@ cancelled jobs leave the earlier store as it was; a damaged capture fails with o
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -21,16 +20,7 @@ from lightdome.render.btfdata import StoreCache
 from lightdome.stores.btf import BTFStore
 from lightdome.stores.damage import DamagedStore
 from tests.conftest import REPO, wait_for
-from tests.pipeline.conftest import SMALL
-
-
-def _digest(path) -> str:
-    h = hashlib.sha256()
-    for root, _, files in sorted(os.walk(path)):
-        for f in sorted(files):
-            h.update(f.encode())
-            h.update(Path(root, f).read_bytes())
-    return h.hexdigest()
+from tests.pipeline.conftest import SMALL, digest
 
 
 @pytest.fixture
@@ -67,7 +57,7 @@ def test_job_api_refuses_every_out_that_would_destroy_a_store(data, redis_url, k
     client, auth = _api(data, redis_url, key_prefix)
     cap, good = data / "captures" / "cap.zarr", data / "objects" / "good.zarr"
     shutil.copytree(cap, data / "objects" / "other-capture.zarr")  # a capture that sits among the objects
-    before = {p: _digest(p) for p in (cap, good, data / "objects" / "other-capture.zarr")}
+    before = {p: digest(p) for p in (cap, good, data / "objects" / "other-capture.zarr")}
     body = {"capture": str(cap), "scan": str(data / "objects" / "scan.ply"), "params": SMALL}
     try:
         for out, code, words in (
@@ -90,7 +80,7 @@ def test_job_api_refuses_every_out_that_would_destroy_a_store(data, redis_url, k
         r = client.post("/v1/jobs", json={**body, "out": str(good), "replace": True}, headers=auth)
         assert r.status_code == 409 and job["id"] in r.json()["detail"]  # one job per object at a time
         assert client.post(f"/v1/jobs/{job['id']}/cancel", headers=auth).json()["state"] == "cancelled"
-        assert {p: _digest(p) for p in before} == before
+        assert {p: digest(p) for p in before} == before
         assert BTFStore.open(str(good)).attrs["status"] == "success"
         assert StoreCache(data / "objects").list_ids() == ["good", "other-capture"]
     finally:
@@ -102,7 +92,7 @@ def test_replacing_a_store_keeps_the_old_one_until_the_new_one_is_complete(data,
                                                                           key_prefix):
     client, auth = _api(data, redis_url, key_prefix)
     good = data / "objects" / "good.zarr"
-    before = _digest(good)
+    before = digest(good)
     body = {"capture": str(data / "captures" / "cap.zarr"), "scan": str(data / "objects" / "scan.ply"),
             "out": str(good), "replace": True, "params": {**SMALL, "fault_delay_s": 1.0}}
     workers(1)
@@ -110,11 +100,11 @@ def test_replacing_a_store_keeps_the_old_one_until_the_new_one_is_complete(data,
         job = client.post("/v1/jobs", json=body, headers=auth).json()
         partial = Path(f"{good}.partial-{job['id']}")
         wait_for(lambda: client.get(f"/v1/jobs/{job['id']}").json()["blocks_done"] >= 1, 120, what="a block")
-        assert _digest(good) == before and partial.is_dir()  # the job writes beside the object
+        assert digest(good) == before and partial.is_dir()  # the job writes beside the object
         assert StoreCache(data / "objects").list_ids() == ["good"]  # the partial store is no object
         assert client.post(f"/v1/jobs/{job['id']}/cancel", headers=auth).status_code == 200
         assert BTFStore.open(str(partial)).attrs["status"] == "cancelled"
-        assert _digest(good) == before and BTFStore.open(str(good)).attrs["status"] == "success"
+        assert digest(good) == before and BTFStore.open(str(good)).attrs["status"] == "success"
         # the retry goes on in the same partial store and installs it when it succeeds
         assert client.post(f"/v1/jobs/{job['id']}/retry", headers=auth).status_code == 202
         wait_for(lambda: client.get(f"/v1/jobs/{job['id']}").json()["state"] in ("succeeded", "failed"), 240,
@@ -145,7 +135,7 @@ def test_a_damaged_capture_fails_naming_array_and_chunk_and_leaves_no_running_st
     # the command line: one line, non-zero, nothing left running
     env = {**os.environ, "PYTHONPATH": str(REPO / "services")}
     good = data / "objects" / "good.zarr"
-    before = _digest(good)
+    before = digest(good)
     p = subprocess.run([sys.executable, "-m", "lightdome", "process", str(cap), "--out", str(good),
                         "--eager", "--n-patches", "48"], capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode == 2 and "--replace" in p.stderr  # an existing store needs --replace
@@ -155,7 +145,7 @@ def test_a_damaged_capture_fails_naming_array_and_chunk_and_leaves_no_running_st
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 1 and "Traceback" not in p.stderr, p.stderr
     assert len(lines) == 1 and "'images' chunk (2, 0, 0, 0)" in lines[0] and "cap.zarr" in lines[0], p.stderr
-    assert _digest(good) == before
+    assert digest(good) == before
     leftovers = [q for q in good.parent.iterdir() if ".partial-" in q.name]
     assert leftovers and all(BTFStore.open(str(q)).attrs["status"] == "failed" for q in leftovers)
     assert not [q for q in data.rglob("zarr.json")

@@ -67,6 +67,4 @@ def resolve(spec: dict) -> dict:
         n = auto_patch_count(camera, area, int(params["patch_size"]))
     except (KeyError, ValueError, ZeroDivisionError) as exc:
         raise stages.JobInputError(f"capture {spec['capture']!r}: camera attributes unusable ({exc})") from exc
-    if not math.isfinite(n):
-        raise stages.JobInputError("cannot choose a patch count from the capture")
     return {**spec, "params": {**params, "n_patches": n}}

@@ -168,17 +168,6 @@ def dome_camera(alpha: float, beta: float, distance: float, fov_deg: float) -> d
             "up": (R.T @ np.array([0.0, 1.0, 0.0])).tolist(), "fov_deg": fov_deg}
 
 
-def held_out_request(alpha: float, beta: float, lam: float, *, camera_distance: float, fov_deg: float,
-                     lamp_distance: float, falloff: str, size: int, deformation=None,
-                     options: dict | None = None) -> RenderRequest:
-    """The request that sees the object as the dome would at pose (α, β, 0, λ), in the object frame."""
-    R = object_rotation(alpha, beta, 0.0)
-    case = Case("pose", dome_camera(alpha, beta, camera_distance, fov_deg),
-                [{"position": (R.T @ lamp_position(lam, lamp_distance)).tolist(), "intensity": 1.0}],
-                falloff, list(deformation or []))
-    return case.request(size, deformed=bool(deformation), options=options)
-
-
 def fixed_cases(scene, n: int = 6) -> list[Case]:
     """The six virtual dome poses of :data:`HELD_OUT` (deformed: :data:`DEFORMATION`)."""
     out = []
@@ -259,12 +248,6 @@ def random_cases(n: int, seed: int, scene, beta_deg: tuple[float, float] = RANDO
 
 
 # ---- the evaluation ----------------------------------------------------------------------------------
-def _truth_renderer(scene, renderer: str):
-    from lightdome.sim.truth import renderer_for
-
-    return renderer_for(scene) if renderer == "raycast" else renderer_for(scene, renderer=renderer)
-
-
 def evaluate(store: str, scene: str, *, size: int = 384, cases: list[Case] | None = None, n_random: int = 12,
              seed: int = 0, images_dir: str | None = None, methods: dict | None = None,
              truth: str = "raycast") -> dict:
@@ -274,9 +257,10 @@ def evaluate(store: str, scene: str, *, size: int = 384, cases: list[Case] | Non
     the truth and the error map of every case are written there as PNGs, with ``cases.csv``.
     """
     from lightdome.sim.scenes import load_scene
+    from lightdome.sim.truth import renderer_for
 
     sc = load_scene(scene)
-    truth_renderer = _truth_renderer(sc, truth)
+    truth_renderer = renderer_for(sc, renderer=truth)
     data = load_btf(store)
     captured = Coverage.of(data)
     methods = methods or METHODS
