@@ -52,6 +52,9 @@ home: {alpha: 0.0, beta: 0.0, gamma: 0.0, lambda: 30.0}
 camera_distance_mm: 600.0  # platform centre to the camera's centre of projection
 lamp_distance_mm: 800.0    # platform centre to the lamp
 lamp_intensity: 1.0
+# the platform under the object (measure it once): processing ray casts it as an occluder and shadow caster,
+# so what it hides of a base is filled instead of fitted to the disc's colour; leave it out if unknown
+platform: {disc_radius_mm: 24.0, disc_thickness_mm: 4.0, post_radius_mm: 6.0, post_length_mm: 200.0, gap_mm: 0.0}
 
 camera:
   kind: opencv

@@ -54,3 +54,24 @@ def test_can_stages_against_ground_truth(can_store):
     m = int(np.flatnonzero(st.valid[p])[0])
     tex = st.reconstruct(p, m)
     assert np.isfinite(tex).all() and 0 <= np.median(tex) <= 255
+
+
+def test_the_platform_hides_the_middle_of_the_base(can_store):
+    """The capture describes the platform (a 24 mm disc under the can's 33 mm base): the texels it hides
+    in every frame are holes that the fill stage fills, never fits of the disc's own colour."""
+    st = BTFStore.open(can_store)
+    lay = st.patch_layout
+    ok = np.asarray(lay["texel_face"]) >= 0
+    pos = np.asarray(lay["texel_position"], float)
+    nrm = np.asarray(lay["texel_normal"], float)
+    observations = np.asarray(st.group["samples/texel_observations"][...])
+    filled = np.asarray(st.group["samples/texel_filled"][...])
+    radius = np.hypot(pos[..., 0], pos[..., 2])
+    base = ok & (nrm[..., 1] < -0.9) & (pos[..., 1] < pos[..., 1][ok].min() + 1.0)
+    hidden = base & (radius < 24.0 - 2.0)
+    assert hidden.sum() > 20
+    assert (observations[hidden] == 0).all()
+    assert filled[hidden].all()
+    # the side wall is seen as before
+    side = ok & (np.abs(nrm[..., 1]) < 0.3)
+    assert (observations[side] > 0).mean() > 0.9

@@ -122,6 +122,7 @@ def test_capture_on_the_simulated_dome_stores_frames_plates_scene_and_scan(short
     g = zarr.open_group(str(out), mode="r")
     assert g.attrs["status"] == "success" and g.attrs["scene_name"] == "can"
     assert g.attrs["scene"]["name"] == "can" and g.attrs["lamp"]["distance_mm"] > 0
+    assert g.attrs["platform"]["disc_radius_mm"] == 24.0  # reported by the dome, for processing
     images = np.asarray(g["images"][:]).astype(int)
     plates = np.asarray(g["backgrounds"][:]).astype(int)
     lams = np.asarray(g["backgrounds_lambda"][:])

@@ -27,6 +27,7 @@ def test_direct_capture_store_layout_and_content(tmp_path):
     a = store.attrs
     assert a["status"] == "success" and a["scene_name"] == "can"
     assert a["lamp"]["distance_mm"] == 800.0 and a["lamp"]["falloff"] == "inverse_square"
+    assert a["platform"]["disc_radius_mm"] == 24.0  # the can's platform, as a rig configuration says it
     scene = Scene.model_validate(a["scene"])
     assert (scene.camera.width, scene.camera.height) == (64, 48)
     cam = PinholeCamera.from_dict(a["camera"])

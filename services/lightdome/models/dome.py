@@ -7,6 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
+from lightdome.models.rig_config import PlatformConfig
 from lightdome.models.scene import Scene
 
 
@@ -38,6 +39,8 @@ class CameraInfo(BaseModel):
     model: str
     exposure_ms: float
     lamp: LampInfo
+    platform: PlatformConfig | None = Field(None, description="the platform under the object, as a rig "
+                                            "configuration describes it (None: no platform)")
     scene: str
     scene_json: Scene
 

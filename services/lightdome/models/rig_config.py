@@ -102,6 +102,21 @@ class ScannerConfig(BaseModel):
     url: str = Field("http://127.0.0.1:8310", description="sim: base URL of the simulated dome")
 
 
+class PlatformConfig(BaseModel):
+    """The platform the object stands on: a disc on a post under the object, turning with it (mm).
+
+    Processing treats it as an occluder and a shadow caster in every frame, so that texels it hides (the
+    middle of a base) are never-seen holes to fill rather than fits of the disc's own colour. The disc's
+    top lies ``gap_mm`` below the object's lowest point, centred on the turntable's axis."""
+
+    model_config = ConfigDict(extra="forbid")
+    disc_radius_mm: float = Field(..., ge=0, le=10_000)
+    disc_thickness_mm: float = Field(4.0, gt=0, le=10_000)
+    post_radius_mm: float = Field(0.0, ge=0, le=10_000)
+    post_length_mm: float = Field(0.0, ge=0, le=100_000)
+    gap_mm: float = Field(0.0, ge=0, le=10_000, description="space between the object's bottom and the disc")
+
+
 def _default_axes() -> dict[str, AxisConfig]:
     return {
         "alpha": AxisConfig(id=1, min_deg=-180, max_deg=180),
@@ -122,6 +137,9 @@ class RigConfig(BaseModel):
     lamp_intensity: float = Field(1.0, ge=0)
     camera: CameraConfig = Field(default_factory=CameraConfig)
     scanner: ScannerConfig = Field(default_factory=ScannerConfig)
+    platform: PlatformConfig | None = Field(
+        None, description="the platform under the object (hardware: measure it once); None: unknown, nothing "
+        "is treated as hidden by it. In sim mode the simulated dome reports its own.")
     home: dict[Literal["alpha", "beta", "gamma", "lambda"], float] = Field(
         default_factory=lambda: {"alpha": 0.0, "beta": 0.0, "gamma": 0.0, "lambda": 30.0},
         description="pose (degrees) that `home` moves to")

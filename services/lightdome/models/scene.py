@@ -259,6 +259,13 @@ class PlatformSpec(_M):
     gap: float = Field(0.0, ge=0, description="space between the object's bottom and the disc, mm")
     albedo: RGB = Field(default_factory=lambda: [0.04, 0.04, 0.04])
 
+    def described(self) -> dict | None:
+        """The platform as a rig describes it (``RigConfig.platform``, mm), or None when there is none."""
+        if not self.enabled or (self.disc_radius <= 0 and self.post_length <= 0):
+            return None
+        return {"disc_radius_mm": self.disc_radius, "disc_thickness_mm": self.disc_thickness,
+                "post_radius_mm": self.post_radius, "post_length_mm": self.post_length, "gap_mm": self.gap}
+
 
 class SceneCamera(_M):
     """The dome's fixed camera on +Z looking at the origin (intrinsics from ``fov_deg`` unless given)."""

@@ -103,6 +103,45 @@ def lamp_falloff_of(cap: CaptureStore) -> str:
     return f
 
 
+def platform_of(cap: CaptureStore):
+    """The capture's platform (``RigConfig.platform``), or None where the capture does not describe one."""
+    from pydantic import ValidationError
+
+    from lightdome.models.rig_config import PlatformConfig
+
+    p = cap.attrs.get("platform")
+    if p is None:
+        return None
+    try:
+        return PlatformConfig.model_validate(p)
+    except ValidationError as exc:
+        raise JobInputError(f"the capture's platform description is not valid: {exc.errors()[0]['msg']}") from exc
+
+
+def platform_triangles(platform, object_bottom_y: float) -> tuple[np.ndarray, np.ndarray]:
+    """The platform's disc and post as closed triangle cylinders on the Y axis (object frame), the disc's top
+    ``gap_mm`` below ``object_bottom_y``."""
+    import open3d as o3d
+
+    top = object_bottom_y - platform.gap_mm
+    parts = []  # (radius, height, centre y)
+    if platform.disc_radius_mm > 0:
+        parts.append((platform.disc_radius_mm, platform.disc_thickness_mm, top - 0.5 * platform.disc_thickness_mm))
+    if platform.post_radius_mm > 0 and platform.post_length_mm > 0:
+        parts.append((platform.post_radius_mm, platform.post_length_mm,
+                      top - platform.disc_thickness_mm - 0.5 * platform.post_length_mm))
+    verts, faces, off = [], [], 0
+    for radius, height, cy in parts:
+        m = o3d.geometry.TriangleMesh.create_cylinder(radius=radius, height=height, resolution=64)
+        v = np.asarray(m.vertices)[:, [0, 2, 1]] + [0.0, cy, 0.0]  # Open3D's axis is z; ours is y
+        verts.append(v)
+        faces.append(np.asarray(m.triangles) + off)
+        off += len(v)
+    if not verts:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    return np.concatenate(verts), np.concatenate(faces)
+
+
 def nominal_exposure_of(cap: CaptureStore) -> tuple[float, str]:
     """The exposure (ms) the BTF is normalised to, and where it came from.
 
@@ -704,12 +743,14 @@ def hull_masks(occ: np.ndarray, g: np.ndarray, cam: PinholeCamera, poses: np.nda
 
 
 # ---- 3. alignment ------------------------------------------------------------------------------------
-def _raycast_scene(vertices: np.ndarray, faces: np.ndarray):
+def _raycast_scene(vertices: np.ndarray, faces: np.ndarray, *more: tuple[np.ndarray, np.ndarray]):
+    """An Open3D ray-casting scene of a triangle mesh (and of further ``(vertices, faces)`` occluders)."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    for v, f in ((vertices, faces), *more):
+        if len(f):
+            scene.add_triangles(o3d.core.Tensor(np.asarray(v, np.float32)), o3d.core.Tensor(np.asarray(f, np.uint32)))
     return scene
 
 
@@ -1249,7 +1290,12 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     gains = frame_gains(cap)
     poses = cap.measured_poses()
     M = len(poses)
-    scene = _raycast_scene(g["mesh/vertices"][...], g["mesh/faces"][...])
+    mesh_v = np.asarray(g["mesh/vertices"][...])
+    platform = platform_of(cap)
+    # the platform hides and shades parts of the object's base in every frame: without it those texels
+    # would be fitted to the disc's own colour (a can's base 2.5× too dark) instead of being holes to fill
+    occluders = [platform_triangles(platform, float(mesh_v[:, 1].min()))] if platform is not None else []
+    scene = _raycast_scene(mesh_v, g["mesh/faces"][...], *occluders)
     cos_graze = np.cos(np.deg2rad(params["grazing_deg"]))
     Y = np.zeros((Pb, M, T, 3), np.float32)
     W = np.zeros((Pb, M, T), bool)

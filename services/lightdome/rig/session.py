@@ -230,6 +230,7 @@ class CaptureSession:
             "ordered_poses": poses,
             "background_lambdas": lams,
             "time_scale": cfg.time_scale,
+            "platform": cfg.platform.model_dump(mode="json") if cfg.platform is not None else None,
         }
         details = getattr(camera, "details", None)  # the simulated dome says what it shows
         if callable(details):
@@ -239,6 +240,8 @@ class CaptureSession:
                 attrs["scene_name"] = d.get("scene")
             if isinstance(d.get("lamp"), dict):
                 attrs["lamp"] = d["lamp"]
+            if isinstance(d.get("platform"), dict):  # the dome knows its own platform
+                attrs["platform"] = d["platform"]
         store = CaptureStore.create(str(self.store_path), n_frames=len(poses), height=info.height,
                                     width=info.width, n_backgrounds=len(lams), attrs=attrs)
         return store, poses, lams

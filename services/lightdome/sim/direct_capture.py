@@ -31,6 +31,7 @@ def capture_attrs(scene: Scene, renderer: TruthRenderer, session: str) -> dict:
         "lamp": {"distance_mm": scene.lamp.distance_mm, "intensity": scene.lamp.intensity,
                  "falloff": scene.lamp.falloff, "color": list(scene.lamp.color)},
         "rig_config": rig.model_dump(mode="json"),
+        "platform": scene.platform.described(),
         "scene": scene.model_dump(mode="json"),
         "scene_name": scene.name,
     }

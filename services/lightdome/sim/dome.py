@@ -222,6 +222,7 @@ class DomeWorld:
         return {**cam, "model": f"lightdome-sim ({self.scene.name})", "exposure_ms": self.exposure_ms,
                 "lamp": {"distance_mm": self.scene.lamp.distance_mm, "intensity": self.scene.lamp.intensity,
                          "falloff": self.scene.lamp.falloff},
+                "platform": self.scene.platform.described(),
                 "scene": self.scene.name, "scene_json": self.scene.model_dump(mode="json")}
 
     def _sleep(self, seconds: float) -> None:
