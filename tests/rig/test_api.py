@@ -131,6 +131,19 @@ def test_status_change_tokens_return_only_what_changed(rig):
     after = rig.client.get("/v1/status", params={"since": moved["token"]}).json()
     assert "session" in after["changed"] and after["session"]["name"] == "tok"
     assert after["session"]["exit_status"] == "success"
+    # tokens are "<epoch>-<counter>"; one of another epoch (kept across a restart) gets everything
+    epoch, counter = after["token"].rsplit("-", 1)
+    assert epoch == rig.ctl.feed.epoch and int(counter) > 1
+    stale = rig.client.get("/v1/status", params={"since": f"0{epoch}-{counter}", "wait": 5}).json()
+    assert set(stale["changed"]) == {"servos", "session", "sessions", "estop"} and stale["token"] == after["token"]
+    r = rig.client.get("/v1/status", params={"since": "no spaces allowed"})
+    assert r.status_code == 422 and "since" in r.text
+
+
+def test_the_controller_is_the_sessions_host(rig):
+    from lightdome.rig.host import SessionHost
+
+    assert isinstance(rig.ctl, SessionHost)
 
 
 def test_second_opener_of_the_bus_is_refused(rig):

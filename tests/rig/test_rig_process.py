@@ -59,6 +59,7 @@ def test_sse_progress_and_a_killed_rig_leaves_a_store_a_restarted_one_resumes(sh
                             assert p["pose"] is not None
                             break
             assert frames == sorted(frames) and frames[-1] >= 4
+            old_token = httpx.get(url + "/v1/status").json()["token"]
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
         finally:
@@ -77,6 +78,14 @@ def test_sse_progress_and_a_killed_rig_leaves_a_store_a_restarted_one_resumes(sh
             wait_for(lambda: _healthy(url), 60, what="the restarted rig service")
             info = httpx.get(url + "/v1/sessions/crash").json()
             assert info["exit_status"] == "fail" and "interrupted" in info["reason"]
+            # a token from before the restart is of another epoch: the client gets everything again
+            st = httpx.get(url + "/v1/status", params={"since": old_token}).json()
+            assert set(st["changed"]) == {"servos", "session", "sessions", "estop"}
+            assert st["token"].split("-")[0] != old_token.split("-")[0]
+            assert "crash" in [s["name"] for s in st["sessions"]]
+            with httpx.stream("GET", url + "/v1/events", headers={"Last-Event-ID": old_token}, timeout=30) as s:
+                first_id = next(line for line in s.iter_lines() if line.startswith("id:"))
+            assert first_id.split(":", 1)[1].strip() == st["token"].split("-")[0] + "-2"  # the log from its start
             assert info["progress"]["frame"] == written.sum()
             assert httpx.post(url + "/v1/sessions/crash/resume", headers=AUTH).status_code == 200
             info = wait_for(lambda: (i := httpx.get(url + "/v1/sessions/crash").json())["state"] == "finished"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import StrEnum
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -12,7 +13,19 @@ from lightdome.models.rig_config import RigConfig
 # Same rule as lightdome.common.security.NAME_PATTERN (models may not import common): names become paths.
 SESSION_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 
-SessionState = Literal["idle", "running", "pausing", "paused", "aborting", "finished"]
+
+
+class SessionState(StrEnum):
+    """running → (pausing → paused → running)* → (aborting →) finished. The values are the JSON strings."""
+
+    IDLE = "idle"
+    RUNNING = "running"
+    PAUSING = "pausing"
+    PAUSED = "paused"
+    ABORTING = "aborting"
+    FINISHED = "finished"
+
+
 ExitStatus = Literal["success", "abort", "fail"]
 AxisName = Literal["alpha", "beta", "gamma", "lambda"]
 
@@ -107,7 +120,8 @@ class TorqueRequest(BaseModel):
 class StatusResponse(BaseModel):
     """GET /v1/status: ``token`` to pass back as ``since``; only sections changed after it are filled."""
 
-    token: int
+    token: str = Field(..., description="'<epoch>-<counter>'; a token of another epoch (the rig service "
+                                        "restarted) is answered with everything, like since=0")
     changed: list[str]
     servos: list[ServoInfo] | None = None
     session: SessionInfo | None = None
@@ -119,7 +133,7 @@ class Event(BaseModel):
     """One server-sent event on /v1/events: ``type`` is the SSE event name, ``data`` its JSON body."""
 
     type: Literal["progress", "state", "servos", "fault", "estop"]
-    token: int
+    token: str = Field(..., description="the event's change token, '<epoch>-<counter>' (its SSE id)")
     data: dict
 
 

@@ -39,9 +39,11 @@ from lightdome.models.session import (
     TorqueState,
 )
 from lightdome.rig.controller import Conflict, NotFound, RigController
+from lightdome.rig.feed import TOKEN_PATTERN
 
 NAME_PATH = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 MAX_WAIT_S = 30.0
+SSE_WAKE_S = 5.0  # an idle event stream looks at its connection this often
 
 
 class RigSettings(ServiceSettings):
@@ -246,23 +248,24 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
         return Response(ctl().background_png(name, index), media_type="image/png")
 
     # ---- live status -----------------------------------------------------------------------------------------
+    token_query = {"pattern": TOKEN_PATTERN, "description": "change token of the last status you have "
+                   "('<epoch>-<counter>'); '0' or a token of another epoch: everything"}
+
     @app.get("/v1/status", tags=["status"], response_model=StatusResponse, responses=error_responses(422))
-    async def status(since: int = Query(0, ge=0, description="token of the last status you have"),
+    async def status(since: str = Query("0", **token_query),
                      wait: float = Query(0.0, ge=0, le=MAX_WAIT_S,
                                          description="seconds to wait for a change (long poll)")
                      ) -> StatusResponse:
-        """Everything that changed after token ``since`` (all of it for since=0). With ``wait`` the call
-        returns as soon as something changes, or after ``wait`` seconds with ``changed: []``."""
+        """Everything that changed after token ``since`` (all of it for since=0 or a token from before a
+        restart). With ``wait`` the call returns as soon as something changes, or after ``wait`` seconds
+        with ``changed: []``."""
         c = ctl()
-        if since > c.feed.token:  # a token from before a restart of the service: send everything
-            since = 0
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + wait
-        while c.feed.token <= since and loop.time() < deadline:
-            await asyncio.sleep(0.05)
-        token = c.feed.token
-        changed = c.feed.changed_since(since) if since else ["servos", "session", "sessions", "estop"]
-        out = StatusResponse(token=token, changed=changed)
+        after = c.feed.counter_of(since)
+        if wait:
+            await c.feed.wait_async(after, wait)
+        counter = c.feed.counter
+        changed = c.feed.changed_since(after)
+        out = StatusResponse(token=c.feed.token_of(counter), changed=changed)
         if "servos" in changed:
             out.servos = c.servos(fresh=False)
         if "session" in changed:
@@ -279,22 +282,21 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
              responses={200: {"content": {"text/event-stream": {}},
                               "description": "server-sent events; each one's data is a RigEvent's data"},
                         **error_responses(422)})
-    async def events(request: Request, since: int | None = Query(None, ge=0)) -> EventSourceResponse:
+    async def events(request: Request, since: str | None = Query(None, **token_query)) -> EventSourceResponse:
         """Server-sent events: ``progress`` (frame i/N, pose, ETA), ``state``, ``servos``, ``fault``,
-        ``estop``. Each event's id is its change token; reconnect with Last-Event-ID (or ?since=)."""
+        ``estop``. Each event's id is its change token; reconnect with Last-Event-ID (or ?since=). A token
+        of another epoch (the service restarted) replays the new process's log from its start."""
         c = ctl()
-        last = request.headers.get("last-event-id")
-        cursor = since if since is not None else (int(last) if last and last.isdigit() else c.feed.token)
+        token = since if since is not None else request.headers.get("last-event-id")
+        cursor = c.feed.counter_of(token) if token is not None else c.feed.counter
 
         async def stream():
             nonlocal cursor
-            while True:
-                if await request.is_disconnected():
-                    return
-                for token, kind, data in c.feed.events_since(cursor):
-                    cursor = token
-                    yield {"event": kind, "id": str(token), "data": json.dumps(data)}
-                await asyncio.sleep(0.05)
+            while not await request.is_disconnected():
+                for counter, kind, data in c.feed.events_since(cursor):
+                    cursor = counter
+                    yield {"event": kind, "id": c.feed.token_of(counter), "data": json.dumps(data)}
+                await c.feed.wait_async(cursor, SSE_WAKE_S)
 
         return EventSourceResponse(stream(), ping=15)
 

@@ -183,7 +183,7 @@ def follow_session(client: httpx.Client, name: str, progress: bool = True, poll_
                        TextColumn("{task.fields[pose]}"), TimeRemainingColumn())
         bar.start()
         task = bar.add_task(name, total=None, pose="")
-    token = 0
+    token = "0"  # nothing seen yet
     last_answer = time.monotonic()
     try:
         while True:

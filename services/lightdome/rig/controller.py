@@ -1,38 +1,34 @@
 """The rig controller: sole owner of the servo bus, camera and scanner; runs capture sessions.
 
 The FastAPI app (``rig/app.py``) is a thin shell over this class, so tests and the ``capture`` command can
-use it in-process too. Everything that changes is published on :class:`ChangeFeed`: a monotonically
-increasing token per change, per-section tokens for ``GET /v1/status?since=``, and a bounded event log for
-the SSE stream.
+use it in-process too. Everything that changes is published on its :class:`~lightdome.rig.feed.ChangeFeed`.
+It is the :class:`~lightdome.rig.host.SessionHost` of its sessions.
 """
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import logging
 import threading
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
-from prometheus_client import CollectorRegistry, Counter, Histogram
 
 from lightdome.common.security import validate_name
 from lightdome.hardware.errors import SoftLimitError
 from lightdome.hardware.servo_driver import ServoDriver
 from lightdome.models.plan import BUILTIN_PLANS, CapturePlan, builtin_plan
 from lightdome.models.rig_config import RigConfig
-from lightdome.models.session import ServoInfo, SessionInfo
+from lightdome.models.session import Progress, ServoInfo, SessionInfo, SessionState
 from lightdome.rig import devices
+from lightdome.rig.feed import ChangeFeed
+from lightdome.rig.images import THUMB_WIDTH, encode_png
+from lightdome.rig.metrics import RigMetrics
 from lightdome.rig.session import CaptureSession
 from lightdome.stores.capture import CaptureStore
 
 log = logging.getLogger(__name__)
-
-THUMB_WIDTH = 160
-SECTIONS = ("servos", "session", "sessions", "estop")
 
 
 class Conflict(RuntimeError):
@@ -44,60 +40,6 @@ class NotFound(KeyError):
 
     def __str__(self) -> str:
         return str(self.args[0]) if self.args else "not found"
-
-
-class ChangeFeed:
-    def __init__(self, maxlen: int = 2000):
-        self._cond = threading.Condition()
-        self.token = 1  # since=0 always means "everything"
-        self.section_tokens = {s: 0 for s in SECTIONS}
-        self.events: collections.deque[tuple[int, str, dict]] = collections.deque(maxlen=maxlen)
-
-    def publish(self, section: str, event_type: str, data: dict) -> int:
-        with self._cond:
-            self.token += 1
-            self.section_tokens[section] = self.token
-            if section == "session":
-                self.section_tokens["sessions"] = self.token
-            self.events.append((self.token, event_type, data))
-            self._cond.notify_all()
-            return self.token
-
-    def changed_since(self, since: int) -> list[str]:
-        with self._cond:
-            return [s for s, t in self.section_tokens.items() if t > since]
-
-    def events_since(self, since: int) -> list[tuple[int, str, dict]]:
-        with self._cond:
-            return [e for e in self.events if e[0] > since]
-
-
-def encode_png(image: np.ndarray, max_width: int | None = None) -> bytes:
-    img = np.asarray(image, dtype=np.uint8)
-    if max_width and img.shape[1] > max_width:
-        h = max(1, round(img.shape[0] * max_width / img.shape[1]))
-        img = cv2.resize(img, (max_width, h), interpolation=cv2.INTER_AREA)
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return buf.tobytes()
-
-
-class RigMetrics:
-    """The rig's Prometheus instruments (own registry; the app's ``/metrics`` serves it)."""
-
-    def __init__(self) -> None:
-        self.registry = CollectorRegistry()
-        self.frames_captured = Counter("lightdome_rig_frames_captured_total",
-                                       "frames written durably to a session store", registry=self.registry)
-        self.backgrounds_captured = Counter("lightdome_rig_backgrounds_captured_total",
-                                            "background plates written to a session store",
-                                            registry=self.registry)
-        self.move_seconds = Histogram("lightdome_rig_move_seconds", "servo moves, command to settled",
-                                      registry=self.registry,
-                                      buckets=(0.01, 0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 30))
-        self.sessions = Counter("lightdome_rig_sessions_total", "finished capture sessions by exit status",
-                                ["exit_status"], registry=self.registry)
 
 
 class RigController:
@@ -221,8 +163,11 @@ class RigController:
     # ---- manual control -----------------------------------------------------------------------------------
     def _refuse_while_capturing(self, what: str) -> None:
         s = self.active
-        if s is not None and s.state not in ("paused",):
+        if s is not None and s.state != SessionState.PAUSED:
             raise Conflict(f"cannot {what} while session {s.name!r} is {s.state}; pause or abort it first")
+
+    def positions(self) -> dict[str, float]:
+        return self.driver.positions()
 
     def jog(self, pose: dict[str, float], relative: bool = False) -> dict[str, float]:
         with self._lock:
@@ -306,7 +251,7 @@ class RigController:
         """Resume a paused session, or continue a failed, aborted or interrupted one from its store."""
         with self._lock:
             s = self.active
-            if s is not None and s.name == name and s.state in ("pausing", "paused"):
+            if s is not None and s.name == name and s.state in (SessionState.PAUSING, SessionState.PAUSED):
                 s.request_resume()
                 return s.info()
             if s is not None:
@@ -342,7 +287,7 @@ class RigController:
 
     def pause(self, name: str) -> SessionInfo:
         s = self._active_named(name)
-        if s.state not in ("running", "pausing"):
+        if s.state not in (SessionState.RUNNING, SessionState.PAUSING):
             raise Conflict(f"session {name!r} is {s.state}; only a running session can pause")
         s.request_pause()
         return s.info()
@@ -382,14 +327,12 @@ class RigController:
         return list(out.values())
 
     def _info_from_store(self, name: str, path: Path) -> SessionInfo:
-        from lightdome.models.session import Progress
-
         store = CaptureStore.open(str(path), mode="r")
         a = store.attrs
         written = store.written_mask()
         status = a.get("status")
         return SessionInfo(
-            name=name, state="finished", exit_status=status if status in ("success", "abort", "fail") else "fail",
+            name=name, state=SessionState.FINISHED, exit_status=status if status in ("success", "abort", "fail") else "fail",
             reason=a.get("reason"), plan=(a.get("plan") or {}).get("name", "?"), store=str(path),
             progress=Progress(frame=int(written.sum()), total=len(written),
                               backgrounds_done=int(store.backgrounds_written().sum()),
@@ -440,4 +383,4 @@ class RigController:
         return encode_png(np.asarray(store.group["backgrounds"][index]))
 
 
-__all__ = ["RigController", "Conflict", "NotFound", "SoftLimitError", "encode_png"]
+__all__ = ["RigController", "Conflict", "NotFound", "SoftLimitError"]

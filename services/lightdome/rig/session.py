@@ -22,7 +22,6 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,11 +29,9 @@ from lightdome.core.conventions import AXES
 from lightdome.hardware.protocols import CameraError, Frame, supports_trigger
 from lightdome.models.plan import CapturePlan, estimate_plan, move_time
 from lightdome.models.rig_config import wall_seconds
-from lightdome.models.session import Progress, SessionInfo
+from lightdome.models.session import Progress, SessionInfo, SessionState
+from lightdome.rig.host import SessionHost
 from lightdome.stores.capture import CaptureStore
-
-if TYPE_CHECKING:
-    from lightdome.rig.controller import RigController
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +67,7 @@ def camera_exposure_ms(camera, default: float) -> float:
 
 
 class CaptureSession:
-    def __init__(self, ctl: RigController, name: str, plan: CapturePlan, store_path: Path, *,
+    def __init__(self, ctl: SessionHost, name: str, plan: CapturePlan, store_path: Path, *,
                  resume: bool = False, exposure_ms: float | None = None):
         self.ctl = ctl
         self.name = name
@@ -78,7 +75,7 @@ class CaptureSession:
         self.store_path = Path(store_path)
         self.resume = resume
         self.exposure_ms = exposure_ms or plan.exposure_ms
-        self.state = "running"
+        self.state = SessionState.RUNNING
         self.exit_status: str | None = None
         self.reason: str | None = None
         self.started_at = time.time()
@@ -102,24 +99,24 @@ class CaptureSession:
 
     @property
     def active(self) -> bool:
-        return self.state != "finished"
+        return self.state != SessionState.FINISHED
 
     def request_pause(self) -> None:
-        if self.state == "running":
+        if self.state == SessionState.RUNNING:
             self._pause.set()
-            self._set_state("pausing")
+            self._set_state(SessionState.PAUSING)
 
     def request_resume(self) -> None:
-        if self.state in ("pausing", "paused"):
+        if self.state in (SessionState.PAUSING, SessionState.PAUSED):
             self._pause.clear()
-            self._set_state("running")
+            self._set_state(SessionState.RUNNING)
             self._wake.set()
 
     def request_abort(self) -> None:
-        if self.active and self.state != "aborting":
+        if self.active and self.state != SessionState.ABORTING:
             self._abort.set()
             self._wake.set()
-            self._set_state("aborting")
+            self._set_state(SessionState.ABORTING)
 
     def info(self) -> SessionInfo:
         return SessionInfo(name=self.name, state=self.state, exit_status=self.exit_status, reason=self.reason,
@@ -127,7 +124,7 @@ class CaptureSession:
                            estimate=self.estimate, started_at=self.started_at, finished_at=self.finished_at)
 
     # ---- internals -----------------------------------------------------------------------------------------
-    def _set_state(self, state: str) -> None:
+    def _set_state(self, state: SessionState) -> None:
         self.state = state
         self.ctl.feed.publish("session", "state", self.info().model_dump(mode="json"))
 
@@ -141,14 +138,14 @@ class CaptureSession:
             raise _Aborted()
         if self._pause.is_set():
             self._settle(pending)
-            self._set_state("paused")
+            self._set_state(SessionState.PAUSED)
             while self._pause.is_set() and not self._abort.is_set():
                 self._wake.wait(0.5)
                 self._wake.clear()
             if self._abort.is_set():
                 raise _Aborted()
-            if self.state != "running":
-                self._set_state("running")
+            if self.state != SessionState.RUNNING:
+                self._set_state(SessionState.RUNNING)
 
     def _settle(self, pending: _InFlight | None) -> bool:
         """Wait until the frame in flight is durable. If its image was lost after the exposure, expose it
@@ -273,7 +270,6 @@ class CaptureSession:
 
     def _run(self) -> None:
         ctl = self.ctl
-        driver = ctl.driver
         camera = ctl.camera
         store = None
         try:
@@ -281,7 +277,7 @@ class CaptureSession:
             camera = ctl.camera
             if self.exposure_ms:
                 camera.set_exposure(self.exposure_ms)
-            start = driver.positions()
+            start = ctl.positions()
             exposure_ms = camera_exposure_ms(camera, ctl.config.camera.exposure_ms)
             self.estimate = estimate_plan(self.plan, ctl.config, start, exposure_ms)
             store, poses, lams = self._open_store(camera, lambda: self._ordered_poses(start))
@@ -395,5 +391,5 @@ class CaptureSession:
         if store is not None:
             with contextlib.suppress(Exception):
                 store.set_status(status, reason)
-        self._set_state("finished")
+        self._set_state(SessionState.FINISHED)
         self.ctl.session_finished(self)
