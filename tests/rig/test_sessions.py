@@ -112,7 +112,9 @@ def test_emergency_stop_fails_the_session_and_turns_torque_off(short_dir):
         assert all(s["torque_enable"] == 0 for s in servos.values())
         r = rig.post("/v1/jog", {"pose": {"alpha": 10}})
         assert r.status_code == 409 and "emergency stop" in r.json()["detail"]
-        assert rig.post("/v1/home").status_code == 200  # clears it
+        r = rig.post("/v1/sessions/stop/resume")
+        assert r.status_code == 409 and "clear it first" in r.json()["detail"]
+        assert rig.post("/v1/torque", {"on": True}).status_code == 200  # clears it
         assert rig.post("/v1/sessions/stop/resume").status_code == 200
         assert rig.wait_finished("stop")["exit_status"] == "success"
 

@@ -26,6 +26,15 @@ class SessionState(StrEnum):
     FINISHED = "finished"
 
 
+class RigState(StrEnum):
+    """What the rig as a whole can do now (``GET /v1/rig``)."""
+
+    READY = "ready"          # torque on, no session: jog, home and start are open
+    CAPTURING = "capturing"  # a session is active (paused included)
+    ESTOPPED = "estopped"    # emergency stop latched until torque on (POST /v1/torque {"on": true})
+    FAULT = "fault"          # a servo reports a hardware error (POST /v1/reboot)
+
+
 ExitStatus = Literal["success", "abort", "fail"]
 AxisName = Literal["alpha", "beta", "gamma", "lambda"]
 
@@ -153,6 +162,7 @@ class RigInfo(BaseModel):
     """GET /v1/rig."""
 
     config: RigConfig
+    state: RigState = Field(RigState.READY, description="estopped stays until torque is turned on again")
     estop: bool
     fault: str | None = None
     active_session: str | None = Field(None, description="name of the session running now, if any")

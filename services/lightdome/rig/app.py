@@ -106,7 +106,7 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
     def rig_info() -> RigInfo:
         """The rig configuration (axes, soft limits, home, camera), and whether an emergency stop is on."""
         c = ctl()
-        return RigInfo(config=c.config, estop=c.driver.estopped, fault=c.fault,
+        return RigInfo(config=c.config, state=c.rig_state(), estop=c.driver.estopped, fault=c.fault,
                        active_session=c.active.name if c.active else None)
 
     # ---- servos --------------------------------------------------------------------------------------------
@@ -117,32 +117,35 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
         return ctl().servos(fresh=ctl().active is None)
 
     move_errors = error_responses(401, 409, 422, 503, 504,
-                                  e409="a session is active, a servo fault, emergency stop or torque off",
+                                  e409="a session is active, a servo fault, emergency stop (clear it with "
+                                       "torque on) or torque off",
                                   e422="past a soft limit, or a malformed body", e504="the move timed out")
 
     @app.post("/v1/jog", tags=["servos"], dependencies=[auth], response_model=MeasuredPose,
               responses=move_errors)
     def jog(req: JogRequest) -> MeasuredPose:
-        """Move some axes (degrees, absolute or relative). 422 past a soft limit, 409 during a session."""
+        """Move some axes (degrees, absolute or relative to the commanded pose). 422 past a soft limit, 409
+        during a session or while the emergency stop is in effect."""
         return MeasuredPose(measured=ctl().jog(req.pose, relative=req.relative))
 
     @app.post("/v1/home", tags=["servos"], dependencies=[auth], response_model=MeasuredPose,
               responses=move_errors)
     def home() -> MeasuredPose:
-        """Move to the configured home pose (clears an emergency stop first)."""
+        """Move every axis to the configured home pose. 409 while the emergency stop is in effect."""
         return MeasuredPose(measured=ctl().home())
 
     @app.post("/v1/estop", tags=["servos"], dependencies=[auth], response_model=EstopState,
               responses=error_responses(401, 503))
     def estop() -> EstopState:
-        """Emergency stop: torque off on every servo now; a running session fails."""
+        """Emergency stop: torque off on every servo now; a running session fails. It stays in effect (rig
+        state ``estopped``) until torque is turned on with POST /v1/torque."""
         ctl().emergency_stop()
         return EstopState()
 
     @app.post("/v1/torque", tags=["servos"], dependencies=[auth], response_model=TorqueState,
               responses=error_responses(401, 409, 422, 503))
     def torque(req: TorqueRequest) -> TorqueState:
-        """Torque on (clears an emergency stop) or off on every servo."""
+        """Torque on (this clears an emergency stop) or off on every servo."""
         ctl().set_torque(req.on)
         return TorqueState(torque=req.on)
 

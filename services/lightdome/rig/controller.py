@@ -3,6 +3,10 @@
 The FastAPI app (``rig/app.py``) is a thin shell over this class, so tests and the ``capture`` command can
 use it in-process too. Everything that changes is published on its :class:`~lightdome.rig.feed.ChangeFeed`.
 It is the :class:`~lightdome.rig.host.SessionHost` of its sessions.
+
+Jogs are relative to the commanded pose, kept in degrees (``_commanded``), not to the present position:
+a relative step is added in degrees and converted to ticks once, so steps do not accumulate rounding.
+An emergency stop latches: jog, home, start and resume answer 409 until torque is turned on again.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from lightdome.hardware.errors import SoftLimitError
 from lightdome.hardware.servo_driver import ServoDriver
 from lightdome.models.plan import BUILTIN_PLANS, CapturePlan, builtin_plan
 from lightdome.models.rig_config import RigConfig
-from lightdome.models.session import Progress, ServoInfo, SessionInfo, SessionState
+from lightdome.models.session import Progress, RigState, ServoInfo, SessionInfo, SessionState
 from lightdome.rig import devices
 from lightdome.rig.feed import ChangeFeed
 from lightdome.rig.images import THUMB_WIDTH, encode_png
@@ -29,6 +33,9 @@ from lightdome.rig.session import CaptureSession
 from lightdome.stores.capture import CaptureStore
 
 log = logging.getLogger(__name__)
+
+ESTOP_IN_EFFECT = ("the emergency stop is in effect: clear it first with Torque on (POST /v1/torque "
+                   '{"on": true}), then try again')
 
 
 class Conflict(RuntimeError):
@@ -67,6 +74,7 @@ class RigController:
         self._stop = threading.Event()
         self._monitor: threading.Thread | None = None
         self.fault: str | None = None
+        self._commanded: dict[str, float] = {}  # degrees per axis, see the module docstring
 
     # ---- lifetime ---------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -161,49 +169,83 @@ class RigController:
         return self._servo_infos(states)
 
     # ---- manual control -----------------------------------------------------------------------------------
+    def rig_state(self) -> RigState:
+        if self.driver.estopped:
+            return RigState.ESTOPPED
+        if self.fault or any(st.hardware_error for st in self.driver.last_states().values()):
+            return RigState.FAULT  # (the monitor's latest read; no bus traffic for a status)
+        return RigState.CAPTURING if self.active is not None else RigState.READY
+
     def _refuse_while_capturing(self, what: str) -> None:
         s = self.active
         if s is not None and s.state != SessionState.PAUSED:
             raise Conflict(f"cannot {what} while session {s.name!r} is {s.state}; pause or abort it first")
 
+    def _refuse_while_estopped(self, what: str) -> None:
+        if self.driver.estopped:
+            raise Conflict(f"cannot {what}: {ESTOP_IN_EFFECT}")
+
     def positions(self) -> dict[str, float]:
         return self.driver.positions()
+
+    def _jog_base(self) -> dict[str, float]:
+        """Where relative jogs start: the commanded pose while the servo still holds it as its goal, else
+        the present position (after torque off, a reboot or a failed move the arm may be elsewhere)."""
+        states = self.driver.read_states()
+        base = {}
+        for name, st in states.items():
+            cmd = self._commanded.get(name)
+            ax = self.config.axes[name]
+            held = cmd is not None and ax.deg_to_ticks(cmd) == ax.deg_to_ticks(st.goal_position_deg)
+            base[name] = cmd if held else st.present_position_deg
+        return base
 
     def jog(self, pose: dict[str, float], relative: bool = False) -> dict[str, float]:
         with self._lock:
             self._refuse_while_capturing("jog")
+            self._refuse_while_estopped("jog")
             if relative:
-                cur = self.driver.positions()
-                pose = {k: cur[k] + v for k, v in pose.items()}
+                base = self._jog_base()
+                pose = {k: base[k] + v for k, v in pose.items()}
             self.driver.check_limits(pose)  # before anything is sent
             return self.move(pose)
 
     def home(self) -> dict[str, float]:
         with self._lock:
             self._refuse_while_capturing("home")
-            if self.driver.estopped:
-                self.driver.enable()
-                self.feed.publish("estop", "estop", {"estop": False})
+            self._refuse_while_estopped("home")
             return self.move(dict(self.config.home))
 
     def move(self, pose: dict[str, float]) -> dict[str, float]:
-        """``driver.move`` (blocking until settled), timed into ``lightdome_rig_move_seconds``."""
+        """``driver.move`` (blocking until settled), timed into ``lightdome_rig_move_seconds``; the pose
+        becomes the commanded one."""
         t0 = time.monotonic()
-        measured = self.driver.move(pose)
+        try:
+            measured = self.driver.move(pose)
+        except Exception:
+            for name in pose:  # stopped somewhere on the way: no longer a known commanded angle
+                self._commanded.pop(name, None)
+            raise
+        self._commanded.update({k: float(v) for k, v in pose.items()})
         self.metrics.move_seconds.observe(time.monotonic() - t0)
         return measured
 
     def emergency_stop(self) -> None:
-        """Torque off on every servo at once; a running session fails with the reason."""
+        """Torque off on every servo at once, latched until torque on; a running session fails."""
         self.driver.emergency_stop()
+        self._commanded.clear()
         self.feed.publish("estop", "estop", {"estop": True})
         # A running session's next move raises EmergencyStopped, so it fails with that reason.
 
     def set_torque(self, on: bool) -> None:
+        """Torque on (this is how an emergency stop is cleared) or off on every servo."""
         with self._lock:
+            self._commanded.clear()  # with torque off the arm can be moved by hand
             if on:
+                was_estopped = self.driver.estopped
                 self.driver.enable()
-                self.feed.publish("estop", "estop", {"estop": False})
+                if was_estopped:
+                    self.feed.publish("estop", "estop", {"estop": False})
             else:
                 self._refuse_while_capturing("turn torque off")
                 self.driver.torque_off()
@@ -213,6 +255,7 @@ class RigController:
         with self._lock:
             self._refuse_while_capturing("reboot servos")
             names = axes or [f.axis for f in self.driver.faults()] or list(self.driver.ids)
+            self._commanded.clear()
             self.driver.reboot(names, torque_on=True)
             self.fault = None
             self.driver.read_states()
@@ -240,8 +283,7 @@ class RigController:
             path = self.store_path(name)
             if path.exists():
                 raise Conflict(f"session {name!r} already exists ({path}); resume it or choose another name")
-            if self.driver.estopped:
-                raise Conflict("emergency stop is in effect; home or enable torque first")
+            self._refuse_while_estopped("start a session")
             self.ensure_camera()
             s = CaptureSession(self, name, plan, path, exposure_ms=exposure_ms)
             self._begin(s)
@@ -263,8 +305,7 @@ class RigController:
             attrs = store.attrs
             if attrs.get("status") == "success":  # (a failed scan after the last frame can be resumed)
                 raise Conflict(f"session {name!r} is complete; nothing to resume")
-            if self.driver.estopped:
-                raise Conflict("emergency stop is in effect; home or enable torque first")
+            self._refuse_while_estopped("resume")
             faults = self.driver.faults()
             if faults:
                 raise Conflict(f"cannot resume: {faults[0]}")
