@@ -10,9 +10,10 @@ export const RIG = {
   servos: "/v1/servos",              // GET: [ServoInfo]
   jog: "/v1/jog",                    // POST {pose: {axis: degrees}, relative} -> {measured}
   home: "/v1/home",                  // POST -> {measured}
-  estop: "/v1/estop",                // POST
+  estop: "/v1/estop",                // POST: torque off, latched (rig state "estopped") until torque on
+  torque: "/v1/torque",              // POST {on}: on clears an emergency stop
   reboot: "/v1/reboot",              // POST {axes: [axis]}
-  rig: "/v1/rig",                    // GET: rig configuration (axes with soft limits), estop, active session
+  rig: "/v1/rig",                    // GET: rig configuration (axes, home, time_scale), state, estop, active session
   plans: "/v1/plans",                // GET: built-in plans, {name: description}
   estimate: "/v1/plans/estimate",    // POST {plan} -> PlanEstimate {frames, total_s, ...}; token (inline plans)
   planEstimate: (name) => `/v1/plans/${encodeURIComponent(name)}/estimate`, // GET, built-in plan, no token
