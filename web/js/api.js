@@ -24,16 +24,34 @@ export function setTokenRequired(v) { tokenRequired = Boolean(v); }
 export function getToken() { return sessionStorage.getItem(TOKEN_KEY); }
 export function setToken(t) { if (t) sessionStorage.setItem(TOKEN_KEY, t); else sessionStorage.removeItem(TOKEN_KEY); }
 
+// Pydantic names the branch of a union it tried inside `loc` ("str", "function-after[…]", "AxisRange"):
+// not a field anyone typed. Such segments are left out, and a branch that only says "Input should be a
+// valid string" is left out when another branch of the same union says what is actually wrong.
+const BRANCH = /^(str|int|float|bool|none|(list|dict|set|tuple|literal|nullable|union|tagged-union|json-or-python|function-(after|before|wrap|plain))\[.*\]|[A-Z]\w*)$/;
+const TYPE_MISMATCH = /^Input should be a valid \w+$/;
+const isBranch = (x) => typeof x === "string" && BRANCH.test(x);
+
+function readableErrors(errors) {
+  const items = errors.map((d) => ({ loc: Array.isArray(d.loc) ? d.loc.filter((x) => x !== "body") : [], msg: String(d.msg ?? "") }));
+  const sameUnionOtherBranch = (a, b, k) => b.loc.length > k && b.loc[k] !== a.loc[k] && a.loc.slice(0, k).every((x, i) => b.loc[i] === x);
+  const kept = items.filter((a) => {
+    if (!TYPE_MISMATCH.test(a.msg)) return true;
+    const k = a.loc.findLastIndex(isBranch);
+    return k < 0 || !items.some((b) => b !== a && !TYPE_MISMATCH.test(b.msg) && sameUnionOtherBranch(a, b, k));
+  });
+  const lines = kept.map((d) => {
+    const where = d.loc.filter((x) => !isBranch(x)).join(".");
+    const msg = d.msg.replace(/^Value error, /, "");
+    return where ? `${where}: ${msg}` : msg;
+  });
+  return [...new Set(lines)].join("; ");
+}
+
 /** Turn FastAPI's detail (string, or a list of pydantic errors) into one readable sentence. */
 export function detailText(detail) {
   if (detail == null) return "";
   if (typeof detail === "string") return detail;
-  if (Array.isArray(detail)) {
-    return detail.map((d) => {
-      const where = Array.isArray(d.loc) ? d.loc.filter((x) => x !== "body").join(".") : "";
-      return where ? `${where}: ${d.msg}` : d.msg || JSON.stringify(d);
-    }).join("; ");
-  }
+  if (Array.isArray(detail)) return readableErrors(detail.map((d) => (d && typeof d === "object" ? d : { msg: JSON.stringify(d) })));
   return JSON.stringify(detail);
 }
 

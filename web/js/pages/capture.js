@@ -1,12 +1,14 @@
 // Capture page: scene and plan, the estimate before starting, session control, live progress and frames.
-import { call, fmtSeconds, h, showError, stream } from "../api.js";
+import { call, fmtNum, fmtSeconds, h, showError, stream } from "../api.js";
 import { RIG, api } from "../endpoints.js";
+import { ESTOP_TEXT, readRig } from "./rig.js";
 
 const ACTIVE = new Set(["running", "pausing", "paused", "aborting", "starting"]);
+const WATCHED_KEY = "lightdome.capture.session"; // the session shown, kept while the tab lives
 
 export const sessionName = (s) => s.name ?? s.id ?? s.session_id ?? s.session;
 
-export function mount(main, ctx) {
+export function mount(main, ctx, [linked] = []) {
   // The dome's scene is fixed when the dome starts (`lightdome sim dome --scene`): shown, not chosen.
   const sceneOut = h("output", { id: "scene" }, ctx.config.scene || "unknown");
   const planSel = h("select", { id: "plan" });
@@ -15,6 +17,10 @@ export function mount(main, ctx) {
   const estimate = h("p", { id: "estimate", "aria-live": "polite" }, "Pick a plan to see its frame count and duration.");
   const startBtn = h("button", { type: "button", class: "primary", id: "start", onclick: start }, "Start capture");
   const formErr = h("p", { class: "error", role: "alert", id: "capture-error" });
+  // The time scale is the whole simulated stack's (servo emulator, dome, rig), set when it starts.
+  const timeScale = h("output", { id: "time-scale" }, "–");
+  const estopBox = h("div", { class: "estop-state active", id: "capture-estop", role: "status", hidden: true },
+    h("p", {}, ESTOP_TEXT), h("a", { href: "#/rig" }, "Clear it on the Rig page"));
 
   const stateEl = h("span", { class: "state", id: "session-state" }, "idle");
   const progress = h("progress", { id: "progress", max: 1, value: 0, "aria-label": "capture progress" });
@@ -31,6 +37,7 @@ export function mount(main, ctx) {
   const simOnly = ctx.config.mode === "sim";
   main.append(
     h("h1", {}, "Capture"),
+    estopBox,
     h("div", { class: "grid" },
       h("div", { class: "card" },
         h("h2", {}, "New session"),
@@ -38,6 +45,8 @@ export function mount(main, ctx) {
         h("p", {}, h("label", { for: "plan" }, "Plan "), planSel),
         h("p", {}, h("label", { for: "plan-json" }, "Or a plan as JSON"), h("br"), planText),
         h("p", {}, h("label", { for: "session-name" }, "Session name "), nameIn),
+        simOnly ? h("p", {}, h("label", { for: "time-scale" }, "Time scale "), timeScale,
+          h("span", { class: "muted" }, " virtual seconds per real second, for the whole simulated stack (set at its start: lightdome up --time-scale)")) : null,
         estimate, h("div", { class: "row" }, startBtn), formErr),
       h("div", { class: "card", id: "session-card" },
         h("h2", {}, "Session ", h("span", { id: "session-id" }, ""), " ", stateEl, " ", streamState),
@@ -55,6 +64,17 @@ export function mount(main, ctx) {
   let shownFrames = 0;
   let nFrames = 0;
   let pollTimer = null;
+  let estopped = false;
+
+  async function refreshRig() {
+    const info = await readRig();
+    estopped = Boolean(info && (info.state === "estopped" || info.estop));
+    estopBox.hidden = !estopped;
+    startBtn.disabled = estopped;
+    startBtn.title = estopped ? "blocked while the E-STOP is in effect" : "";
+    const ts = info?.config?.time_scale;
+    timeScale.textContent = typeof ts === "number" ? (ts === 0 ? "0 (instant)" : `${fmtNum(ts, ts < 10 ? 1 : 0)}×`) : "–";
+  }
 
   function planBody() {
     const txt = planText.value.trim();
@@ -110,7 +130,7 @@ export function mount(main, ctx) {
     } catch (e) {
       showError(e, formErr);
     } finally {
-      startBtn.disabled = false;
+      startBtn.disabled = estopped;
     }
   }
 
@@ -163,12 +183,17 @@ export function mount(main, ctx) {
     try {
       const s = await call("rig", RIG.session(current));
       if (mine === updateSeq) show(s);
-    } catch (e) { if (mine === updateSeq) reason.textContent = e.message; }
+    } catch (e) {
+      if (mine !== updateSeq) return;
+      if (e.status === 404 && sessionStorage.getItem(WATCHED_KEY) === current) sessionStorage.removeItem(WATCHED_KEY);
+      reason.textContent = e.message;
+    }
   }
 
   function watch(id, initial) {
     if (current !== id) { grid.replaceChildren(); shownFrames = 0; }
     current = id;
+    sessionStorage.setItem(WATCHED_KEY, id);
     document.getElementById("session-id").textContent = id;
     if (initial && initial.state) show(initial);
     update();
@@ -200,16 +225,19 @@ export function mount(main, ctx) {
   planText.addEventListener("change", updateEstimate);
   pauseBtn.disabled = resumeBtn.disabled = abortBtn.disabled = true;
   loadChoices();
-  refreshSessions();
+  refreshRig();
+  const remembered = linked || sessionStorage.getItem(WATCHED_KEY);
+  if (remembered) watch(remembered); else refreshSessions();
   // Events say *that* something changed; the status call says what, so a missed event loses nothing.
   let lastState = null;
   live = stream(api("rig", RIG.events), {
-    progress: update, state: () => { update(); refreshSessions(); }, fault: update, estop: update,
+    progress: update, state: () => { update(); refreshSessions(); }, fault: update,
+    estop: () => { update(); refreshRig(); },
   }, (st) => {
     streamState.textContent = st === "open" ? "· live" : st === "reconnecting" ? "· reconnecting…" : "";
     if (st === "open" && lastState === "reconnecting") { update(); refreshSessions(); }
     lastState = st;
   });
-  pollTimer = setInterval(() => { if (current) update(); refreshSessions(); }, 5000);
+  pollTimer = setInterval(() => { if (current) update(); refreshSessions(); refreshRig(); }, 5000);
   return () => { if (live) live.close(); clearInterval(pollTimer); };
 }
