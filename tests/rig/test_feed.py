@@ -6,7 +6,6 @@ import asyncio
 import threading
 
 from lightdome.rig.feed import SECTIONS, ChangeFeed
-from tests.conftest import wait_for
 
 
 def test_a_token_of_another_epoch_or_from_the_future_means_everything():
@@ -33,18 +32,6 @@ def test_sections_report_only_what_changed_after_a_token():
     assert feed.changed_since(feed.counter) == []
 
 
-def test_a_thread_waiting_is_woken_by_a_publish():
-    feed = ChangeFeed()
-    seen = feed.counter
-    result: list[bool] = []
-    waiter = threading.Thread(target=lambda: result.append(feed.wait(seen, timeout=60)))
-    waiter.start()
-    feed.publish("servos", "servos", {})
-    waiter.join(30)
-    assert result == [True]
-    assert feed.wait(feed.counter, timeout=0) is False  # nothing new: the timeout answers
-
-
 def test_an_async_waiter_is_woken_by_a_publish_from_another_thread():
     feed = ChangeFeed()
 
@@ -63,4 +50,4 @@ def test_an_async_waiter_is_woken_by_a_publish_from_another_thread():
     woke, quiet = asyncio.run(scenario())
     assert woke is True and quiet is False
     assert not feed._async_waiters  # nobody left registered
-    wait_for(lambda: feed.counter == 2, 1, what="one change")
+    assert feed.counter == 2

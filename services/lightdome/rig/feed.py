@@ -6,8 +6,8 @@ the new process starts again at 1 and could otherwise look older or newer than i
 foreign token) means "I have nothing". Per-section counters answer ``GET /v1/status?since=``; a bounded
 event log feeds the SSE stream.
 
-Writers are threads (the servo monitor, sessions, request handlers); readers are threads
-(:meth:`ChangeFeed.wait`) or asyncio tasks (:meth:`ChangeFeed.wait_async`), each woken by ``publish``.
+Writers are threads (the servo monitor, sessions, request handlers); readers are the service's asyncio
+tasks (long polls, event streams), each woken by ``publish`` through its own event, not by a timer.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ TOKEN_PATTERN = r"^[0-9A-Za-z-]{1,64}$"  # what /v1/status and /v1/events accept
 class ChangeFeed:
     def __init__(self, maxlen: int = 2000, epoch: str | None = None):
         self.epoch = epoch or secrets.token_hex(4)
-        self._cond = threading.Condition()
+        self._lock = threading.Lock()
         self._counter = 1  # counter 0 is "nothing seen", so a fresh feed already has news for it
         self._sections = {s: 0 for s in SECTIONS}
         self._events: collections.deque[tuple[int, str, dict]] = collections.deque(maxlen=maxlen)
@@ -54,13 +54,12 @@ class ChangeFeed:
 
     # ---- writing ----------------------------------------------------------------------------------------------
     def publish(self, section: str, event_type: str, data: dict) -> str:
-        with self._cond:
+        with self._lock:
             self._counter += 1
             self._sections[section] = self._counter
             if section == "session":
                 self._sections["sessions"] = self._counter  # the list shows the session too
             self._events.append((self._counter, event_type, data))
-            self._cond.notify_all()
             for loop, event in self._async_waiters:
                 with contextlib.suppress(RuntimeError):  # that loop has closed; its waiter is gone
                     loop.call_soon_threadsafe(event.set)
@@ -70,22 +69,18 @@ class ChangeFeed:
     def changed_since(self, since: int) -> list[str]:
         if since == 0:
             return list(SECTIONS)
-        with self._cond:
+        with self._lock:
             return [s for s, c in self._sections.items() if c > since]
 
     def events_since(self, since: int) -> list[tuple[int, str, dict]]:
-        with self._cond:
+        with self._lock:
             return [e for e in self._events if e[0] > since]
 
-    def wait(self, since: int, timeout: float) -> bool:
-        """Block until something changed after counter ``since`` (True) or ``timeout`` passed (False)."""
-        with self._cond:
-            return self._cond.wait_for(lambda: self._counter > since, timeout)
-
     async def wait_async(self, since: int, timeout: float) -> bool:
-        """:meth:`wait` for the event loop: no thread is held while waiting."""
+        """Wait until something changed after counter ``since`` (True) or ``timeout`` passed (False).
+        No thread is held while waiting."""
         waiter = (asyncio.get_running_loop(), asyncio.Event())
-        with self._cond:
+        with self._lock:
             if self._counter > since:
                 return True
             self._async_waiters.add(waiter)
@@ -96,5 +91,5 @@ class ChangeFeed:
         except TimeoutError:
             return self._counter > since
         finally:
-            with self._cond:
+            with self._lock:
                 self._async_waiters.discard(waiter)
