@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from enum import StrEnum
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -12,7 +13,28 @@ from lightdome.models.rig_config import RigConfig
 # Same rule as lightdome.common.security.NAME_PATTERN (models may not import common): names become paths.
 SESSION_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 
-SessionState = Literal["idle", "running", "pausing", "paused", "aborting", "finished"]
+
+
+class SessionState(StrEnum):
+    """running → (pausing → paused → running)* → (aborting →) finished. The values are the JSON strings."""
+
+    IDLE = "idle"
+    RUNNING = "running"
+    PAUSING = "pausing"
+    PAUSED = "paused"
+    ABORTING = "aborting"
+    FINISHED = "finished"
+
+
+class RigState(StrEnum):
+    """What the rig as a whole can do now (``GET /v1/rig``)."""
+
+    READY = "ready"          # torque on, no session: jog, home and start are open
+    CAPTURING = "capturing"  # a session is active (paused included)
+    ESTOPPED = "estopped"    # emergency stop latched until torque on (POST /v1/torque {"on": true})
+    FAULT = "fault"          # a servo reports a hardware error (POST /v1/reboot)
+
+
 ExitStatus = Literal["success", "abort", "fail"]
 AxisName = Literal["alpha", "beta", "gamma", "lambda"]
 
@@ -107,7 +129,8 @@ class TorqueRequest(BaseModel):
 class StatusResponse(BaseModel):
     """GET /v1/status: ``token`` to pass back as ``since``; only sections changed after it are filled."""
 
-    token: int
+    token: str = Field(..., description="'<epoch>-<counter>'; a token of another epoch (the rig service "
+                                        "restarted) is answered with everything, like since=0")
     changed: list[str]
     servos: list[ServoInfo] | None = None
     session: SessionInfo | None = None
@@ -119,7 +142,7 @@ class Event(BaseModel):
     """One server-sent event on /v1/events: ``type`` is the SSE event name, ``data`` its JSON body."""
 
     type: Literal["progress", "state", "servos", "fault", "estop"]
-    token: int
+    token: str = Field(..., description="the event's change token, '<epoch>-<counter>' (its SSE id)")
     data: dict
 
 
@@ -139,6 +162,7 @@ class RigInfo(BaseModel):
     """GET /v1/rig."""
 
     config: RigConfig
+    state: RigState = Field(RigState.READY, description="estopped stays until torque is turned on again")
     estop: bool
     fault: str | None = None
     active_session: str | None = Field(None, description="name of the session running now, if any")
