@@ -56,9 +56,9 @@ class PipelineParams(BaseModel):
         False, description="refit Phong without the entries whose residual exceeds the clamp (drops the "
                            "peaks of sharp highlights along with the outliers; off by default)")
     normal_smoothing_mm: float = Field(
-        0.0, ge=0, le=50, description="texel normals: vertex normals diffused over the mesh to about this "
-                                      "radius, past the scan's noise (0: none, the default: on the simulated "
-                                      "can it cost 0.4 dB undeformed; see docs/pipeline.md)")
+        3.0, ge=0, le=50, description="texel normals: vertex normals diffused over the mesh to about this "
+                                      "radius, past the scan's noise (0: none). 3 mm is best of 0/3/5 on the "
+                                      "simulated can and can-ggx (+1.3 / +0.2 dB undeformed; docs/pipeline.md)")
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
     lobes: list[Literal["phong", "aniso"]] = Field(
         default_factory=lambda: ["phong", "aniso"], min_length=1, max_length=2,
