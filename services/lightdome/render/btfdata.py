@@ -404,6 +404,12 @@ class StoreCache:
         with self._lock:
             self._damage[object_id] = (key, str(exc))
 
+    def forget(self, object_id: str) -> None:
+        """Drop everything cached of ``object_id`` (its store was deleted or renamed)."""
+        with self._lock:
+            for d in (self._data, self._attrs, self._damage):
+                d.pop(object_id, None)
+
     def damage(self, object_id: str) -> str | None:
         """Why the store is damaged (as found so far for its current ``zarr.json``), or None."""
         try:

@@ -5,6 +5,8 @@ Endpoints (reading needs no token; a render costs CPU, so it needs the token whe
 * ``GET /healthz``
 * ``GET /v1/objects`` — the stores with a summary each
 * ``GET /v1/objects/{id}`` — attributes and the quality report of one store
+* ``DELETE /v1/objects/{id}`` and ``POST /v1/objects/{id}/rename`` (token) — remove or rename a store;
+  409 while a job writes it (:mod:`lightdome.stores.objects`)
 * ``POST /v1/objects/{id}/renders`` — body :class:`~lightdome.models.render_request.RenderRequest`;
   returns PNG (default), EXR or .npy (float32, linear) by ``?format=png|exr|npy`` or the Accept header;
   ``?alpha=true`` adds the object mask as an alpha channel (RGBA PNG: 255 object, 0 background). The
@@ -26,12 +28,14 @@ from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import Counter, Gauge, Histogram
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from lightdome.common.observability import instrument
-from lightdome.common.security import install_guard, token_dependency, validate_name
+from lightdome.common.security import NAME_PATTERN, install_guard, token_dependency, validate_name
 from lightdome.common.settings import ServiceSettings
+from lightdome.models.api import error_responses
 from lightdome.models.render_request import RenderRequest
+from lightdome.stores import objects as object_stores
 
 from . import output
 from .btfdata import DamagedStore, NotABTFStore, StoreCache, coverage
@@ -74,6 +78,27 @@ class ObjectList(BaseModel):
 
 class ObjectDetail(ObjectSummary):
     attrs: dict = Field(default_factory=dict)
+
+
+class RenameRequest(BaseModel):
+    """Body of ``POST /v1/objects/{id}/rename``."""
+
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(..., description="the new object name (the store becomes <name>.zarr)",
+                      pattern=NAME_PATTERN, max_length=64)
+
+    @field_validator("name")
+    @classmethod
+    def _safe(cls, v: str) -> str:
+        return validate_name(v, "object name")
+
+
+class ObjectChange(BaseModel):
+    """What a delete or rename did."""
+
+    id: str = Field(..., description="the object's name now (deleted: the name it had)")
+    action: str = Field(..., description="'deleted' or 'renamed'")
+    previous_id: str | None = Field(None, description="rename: the name it had")
 
 
 class Health(BaseModel):
@@ -208,6 +233,40 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
         oid = _object_id(object_id)
         attrs = _open_attrs(oid)
         return ObjectDetail(**_summary_from_attrs(oid, attrs), attrs=_json_safe(attrs))
+
+    changes = threading.Lock()  # one delete or rename at a time in this service
+
+    def _change(fn, *names: str) -> None:
+        try:
+            with changes:
+                fn()
+        except object_stores.StoreMissing as exc:
+            raise HTTPException(404, str(exc)) from exc
+        except (object_stores.StoreBusy, object_stores.StoreExists) as exc:
+            raise HTTPException(409, str(exc)) from exc
+        finally:
+            for n in names:  # the listing, attributes and loaded data of both names are stale now
+                cache.forget(n)
+
+    @app.delete("/v1/objects/{object_id}", response_model=ObjectChange, dependencies=[auth],
+                responses=error_responses(401, 404, 409, 422, e409="a job is writing this object, or it "
+                                          "is a capture store"))
+    def delete_object(object_id: str) -> ObjectChange:
+        """Remove the object's store: renamed out of sight at once, then deleted from the disk."""
+        oid = _object_id(object_id)
+        _change(lambda: object_stores.delete(cache.root, oid), oid)
+        return ObjectChange(id=oid, action="deleted")
+
+    @app.post("/v1/objects/{object_id}/rename", response_model=ObjectChange, dependencies=[auth],
+              responses=error_responses(401, 404, 409, 422, e409="the new name is taken, or a job is "
+                                        "writing either name"))
+    def rename_object(object_id: str, body: RenameRequest) -> ObjectChange:
+        """Give the object's store a new name; never replaces an existing object."""
+        oid = _object_id(object_id)
+        if body.name == oid:
+            raise HTTPException(409, f"object {oid!r} already has that name")
+        _change(lambda: object_stores.rename(cache.root, oid, body.name), oid, body.name)
+        return ObjectChange(id=body.name, action="renamed", previous_id=oid)
 
     @app.post("/v1/objects/{object_id}/renders", dependencies=[auth],
               responses={200: {"content": {m: {} for m in output.FORMATS.values()},
