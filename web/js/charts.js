@@ -104,7 +104,8 @@ export function hemisphere(canvas, cov, label) {
   g.strokeStyle = "#999";
   for (const t of [30, 60, 90]) { g.beginPath(); g.arc(cx, cy, R * Math.sin(t * Math.PI / 180), 0, 2 * Math.PI); g.stroke(); }
   g.fillStyle = "#333";
-  g.fillText(label, 8, H - 8);
+  // ring labels (θ from the normal, at the centre) down the vertical, where the rings are farthest apart
+  for (const t of [30, 60, 90]) g.fillText(`${t}°`, cx + 3, cy + R * Math.sin(t * Math.PI / 180) - 2);
   let pts = Array.isArray(cov) ? cov : cov?.directions;
   if (!pts && cov?.counts) {
     pts = [];

@@ -33,7 +33,8 @@ export const JOBS = {
 
 export const RENDER = {
   objects: "/v1/objects",            // GET: {objects: [...]}
-  object: (id) => `/v1/objects/${encodeURIComponent(id)}`, // GET: ObjectDetail, with the quality report
+  object: (id) => `/v1/objects/${encodeURIComponent(id)}`, // GET, DELETE (token): ObjectDetail with the quality report; DELETE removes the store
+  rename: (id) => `/v1/objects/${encodeURIComponent(id)}/rename`, // POST {name} (token): never replaces
   renders: (id) => `/v1/objects/${encodeURIComponent(id)}/renders`, // POST RenderRequest; ?alpha=true: RGBA PNG
 };
 

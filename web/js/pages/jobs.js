@@ -40,7 +40,10 @@ export function renderReport(box, report) {
     h("div", { class: "grid" },
       h("figure", {}, c1, h("figcaption", {}, "Residual error histogram (8-bit units)")),
       h("figure", {}, c2, h("figcaption", {}, "PCA rank per patch on the texture layout")),
-      h("figure", {}, h("div", { class: "row" }, c3, c4), h("figcaption", {}, "Coverage of the local view (left) and light (right) hemispheres"))));
+      h("figure", {}, h("div", { class: "row" }, c3, c4), h("figcaption", {}, "Coverage of the local view (left) and light (right) hemispheres"),
+        h("p", { class: "small muted", id: "coverage-legend" }, "Each disc is a hemisphere seen from above the surface: the centre is " +
+          "along the normal (θ 0°), the rings are θ 30°, 60° and 90° (grazing), the angle around is φ (0° to the right); " +
+          "a dot is a captured direction, from purple (few samples) to yellow (most)."))));
   histogram(c1, hist);
   rankHeatmap(c2, ranks, layout);
   hemisphere(c3, cov.view, "view θv, φv");
@@ -61,6 +64,13 @@ export function deriveStages(j) {
     const percent = state === "done" ? 100 : i === cur && name === "blocks" && j.n_blocks ? 100 * j.blocks_done / j.n_blocks : state === "running" ? null : 0;
     return { name, state, percent, duration_s: timings[name] };
   });
+}
+
+/** The next step after a job that succeeded: render its object (nothing for any other state). */
+export function renderLink(j, id) {
+  const obj = objectOf(j);
+  if (j.state !== "succeeded" || !obj) return null;
+  return h("a", { href: `#/render/${encodeURIComponent(obj)}`, class: "next", id, "data-render": obj }, "Render →");
 }
 
 export function mount(main) {
@@ -134,7 +144,8 @@ export function mount(main) {
         h("td", {}, h("span", { class: `state ${j.state}` }, j.state)),
         h("td", {}, j.stage ?? ""), h("td", {}, `${fmtNum(j.percent, 0)} %`), h("td", {}, ACTIVE.has(j.state) ? fmtSeconds(j.eta_s) : ""),
         h("td", { class: "error" }, j.error ?? ""),
-        h("td", {}, h("button", { type: "button", onclick: () => select(jobId(j)) }, "Details")))));
+        h("td", {}, h("span", { class: "row" }, h("button", { type: "button", onclick: () => select(jobId(j)) }, "Details"),
+          renderLink(j))))));
     } catch (e) {
       listState.textContent = `Job service unavailable: ${e.message}`;
       listState.className = "down-state";
@@ -154,6 +165,8 @@ export function mount(main) {
       h("progress", { max: 100, value: j.percent ?? 0, "aria-label": "job progress" }),
       h("p", {}, `Stage: ${j.stage ?? "–"} · ${fmtNum(j.percent, 0)} %` + (ACTIVE.has(j.state) ? ` · ETA ${fmtSeconds(j.eta_s)}` : "")),
       j.error ? h("p", { class: "error", role: "alert", id: "job-failure" }, `Error: ${j.error}`) : "",
+      j.state === "succeeded" ? h("p", { class: "next-step" }, `Next: the object ${objectOf(j)} is ready. `, renderLink(j, "job-render-link"),
+        " · ", h("a", { href: `#/objects/${encodeURIComponent(objectOf(j))}` }, "Object details")) : "",
       h("div", { class: "row" },
         h("button", { type: "button", id: "cancel-job", disabled: !ACTIVE.has(j.state), onclick: () => jobAction(jobId(j), "cancel") }, "Cancel"),
         h("button", { type: "button", id: "retry-job", disabled: !(j.state === "failed" || j.state === "cancelled"), onclick: () => jobAction(jobId(j), "retry") }, "Retry")),

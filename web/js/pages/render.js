@@ -14,13 +14,25 @@ import { objectId } from "./objects.js";
 
 const BUSY_RETRIES = 4; // 503 answers (render queue or truth renderer busy) retried after 1, 2, 3, 4 s
 
+// [key, label, min, max, initial, unit, step]
 const SLIDERS = [
   ["bend", "Bend", -90, 90, 0, "°"],
   ["twist", "Twist", -180, 180, 0, "°"],
-  ["lamp_az", "Lamp azimuth", -180, 180, 30, "°"],
-  ["lamp_el", "Lamp elevation", 0, 89, 40, "°"],
   ["cam_az", "Camera orbit", -180, 180, 0, "°"],
   ["cam_el", "Camera elevation", -60, 80, 15, "°"],
+  ["cam_dist", "Camera distance", 150, 1500, 500, " mm", 10],
+  ["fov", "Field of view", 5, 90, 30, "°"],
+];
+export const MAX_LAMPS = 3;
+// the first lamp is the capture's default; lamps added later start elsewhere and dimmer
+const LAMP_DEFAULTS = [
+  { kind: "distant", az: 30, el: 40, intensity: 1, distance: 500 },
+  { kind: "distant", az: -60, el: 30, intensity: 0.5, distance: 500 },
+  { kind: "point", az: 150, el: 20, intensity: 0.5, distance: 400 },
+];
+const LAMP_SLIDERS = [
+  ["az", "azimuth", -180, 180, "°", 1], ["el", "elevation", 0, 89, "°", 1],
+  ["intensity", "intensity", 0, 2, "", 0.05], ["distance", "distance", 100, 2000, " mm", 10],
 ];
 
 const rad = (d) => d * Math.PI / 180;
@@ -29,14 +41,24 @@ function onSphere(azDeg, elDeg, r) {
   return [r * Math.sin(az) * Math.cos(el), r * Math.sin(el), r * Math.cos(az) * Math.cos(el)];
 }
 
-/** The render request (models/render_request.py) for slider values `v`. */
-export function buildRequest(v, size = 256, distance = 500) {
+/** A lamp of the page ({kind: point|distant, az, el, intensity, distance mm}) as a LightSpec. */
+export function lightOf(l) {
+  const intensity = Number(l.intensity ?? 1);
+  return l.kind === "point" ? { position: onSphere(l.az, l.el, Number(l.distance ?? 500)), intensity }
+    : { direction: onSphere(l.az, l.el, 1), intensity };
+}
+
+/** The render request (models/render_request.py) for slider values `v` (v.lamps: up to three lamps; without
+ * it one distant lamp at v.lamp_az, v.lamp_el). */
+export function buildRequest(v, size = 256) {
   const deformation = [];
   if (Number(v.bend) !== 0) deformation.push({ op: "bend", angle_deg: Number(v.bend), axis: [1, 0, 0] });
   if (Number(v.twist) !== 0) deformation.push({ op: "twist", angle_deg: Number(v.twist), axis: [0, 1, 0] });
+  const lamps = v.lamps ?? [{ kind: "distant", az: v.lamp_az, el: v.lamp_el, intensity: 1 }];
   return {
-    camera: { position: onSphere(v.cam_az, v.cam_el, distance), look_at: [0, 0, 0], up: [0, 1, 0], fov_deg: 30, width: size, height: size },
-    lights: [{ direction: onSphere(v.lamp_az, v.lamp_el, 1), intensity: 1.0 }],
+    camera: { position: onSphere(v.cam_az, v.cam_el, Number(v.cam_dist ?? 500)), look_at: [0, 0, 0], up: [0, 1, 0],
+      fov_deg: Number(v.fov ?? 30), width: size, height: size },
+    lights: lamps.map(lightOf),
     falloff: "inverse",
     deformation,
     background: [0, 0, 0],
@@ -100,17 +122,43 @@ export function coverageWarnings(c) {
 export function mount(main, ctx, args) {
   const objSel = h("select", { id: "render-object" });
   const sizeSel = h("select", { id: "render-size" }, ...[128, 256, 512].map((s) => h("option", { value: s, selected: s === 256 }, `${s}×${s}`)));
-  const values = {};
-  const outputs = {};
-  const sliders = h("div", { class: "sliders" }, ...SLIDERS.flatMap(([key, label, min, max, init, unit]) => {
-    values[key] = init;
-    const id = `slider-${key}`;
+  const values = { lamps: [{ ...LAMP_DEFAULTS[0] }] };
+  /** label, range input and its output; `set(value)` hears each move. */
+  function slider(id, text, min, max, init, unit, step, set) {
     const out = h("output", { for: id, id: `${id}-value` }, `${init}${unit}`);
-    outputs[key] = out;
-    const input = h("input", { id, type: "range", min, max, step: 1, value: init, "data-key": key });
-    input.addEventListener("input", () => { values[key] = Number(input.value); out.textContent = `${input.value}${unit}`; request(); });
-    return [h("label", { for: id }, label), input, out];
+    const input = h("input", { id, type: "range", min, max, step, value: init });
+    input.addEventListener("input", () => { set(Number(input.value)); out.textContent = `${input.value}${unit}`; request(); });
+    return [h("label", { for: id }, text), input, out];
+  }
+  const sliders = h("div", { class: "sliders" }, ...SLIDERS.flatMap(([key, text, min, max, init, unit, step = 1]) => {
+    values[key] = init;
+    return slider(`slider-${key}`, text, min, max, init, unit, step, (x) => { values[key] = x; });
   }));
+  const lampsBox = h("div", { id: "lamps" });
+  const addLamp = h("button", { type: "button", id: "add-lamp", onclick: () => {
+    values.lamps.push({ ...LAMP_DEFAULTS[values.lamps.length] });
+    drawLamps(); request();
+  } }, "Add lamp");
+  // lamp 1 keeps the ids slider-lamp_az / slider-lamp_el; lamp n > 1: slider-lamp<n>_az …
+  function drawLamps() {
+    lampsBox.replaceChildren(...values.lamps.map((l, i) => {
+      const prefix = i === 0 ? "lamp" : `lamp${i + 1}`;
+      const kind = h("select", { id: `${prefix}-kind`, "aria-label": `lamp ${i + 1} kind` },
+        h("option", { value: "distant", selected: l.kind === "distant" }, "distant (direction)"),
+        h("option", { value: "point", selected: l.kind === "point" }, "point (position)"));
+      kind.addEventListener("change", () => { l.kind = kind.value; drawLamps(); request(); });
+      const rows = LAMP_SLIDERS.filter(([k]) => k !== "distance" || l.kind === "point").flatMap(([k, text, min, max, unit, step]) =>
+        slider(`slider-${prefix}_${k}`, `Lamp ${i + 1} ${text}`, min, max, l[k], unit, step, (x) => { l[k] = x; }));
+      const remove = values.lamps.length > 1 ? h("button", { type: "button", id: `remove-lamp-${i + 1}`, onclick: () => {
+        values.lamps.splice(i, 1); drawLamps(); request();
+      } }, `Remove lamp ${i + 1}`) : null;
+      return h("fieldset", { class: "lamp", "data-lamp": i + 1 }, h("legend", {}, `Lamp ${i + 1}`),
+        h("div", { class: "row" }, kind, remove), h("div", { class: "sliders" }, ...rows));
+    }));
+    addLamp.disabled = values.lamps.length >= MAX_LAMPS;
+    addLamp.title = addLamp.disabled ? `at most ${MAX_LAMPS} lamps` : "";
+  }
+  drawLamps();
   const status = h("p", { id: "render-status", "aria-live": "polite", class: "muted" }, "");
   const img = h("img", { id: "render-img", alt: "rendered object" });
   const download = h("a", { id: "download", download: "render.png", href: "#", "aria-disabled": "true" }, "Download PNG");
@@ -125,13 +173,16 @@ export function mount(main, ctx, args) {
   const scoresBox = h("div", { id: "scores", hidden: !ctx.config.truth_available, role: "group", "aria-label": "render against the ground truth" },
     psnr, psnrFrame);
 
+  // three cards: on a narrow window the render comes first, then the controls, then the comparison
   main.append(h("h1", {}, "Render"),
-    h("div", { class: "grid" },
-      h("div", { class: "card" },
+    h("div", { class: "render-layout" },
+      h("div", { class: "card render-controls", id: "render-controls" },
         h("p", {}, h("label", { for: "render-object" }, "Object "), objSel, " ", h("label", { for: "render-size" }, "Size "), sizeSel),
-        sliders, status, h("p", {}, download)),
-      h("div", { class: "card" }, scoresBox, h("div", { class: "renders" },
-        h("figure", {}, img, h("figcaption", {}, "Render (BTF store)"), coverageBox), truthFig, diffFig))));
+        sliders, lampsBox, h("p", {}, addLamp), status, h("p", {}, download)),
+      h("div", { class: "card render-view", id: "render-view" },
+        h("figure", {}, img, h("figcaption", {}, "Render (BTF store)"), coverageBox)),
+      h("div", { class: "card render-compare", hidden: !ctx.config.truth_available }, scoresBox,
+        h("div", { class: "renders" }, truthFig, diffFig))));
 
   let objects = [];
   let renderPng = null, truthPng = null, renderReq = null, truthReq = null;
