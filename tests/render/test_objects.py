@@ -134,3 +134,53 @@ def test_a_capture_store_is_never_deleted(client, objects):
     r = client.delete("/v1/objects/cap", headers=AUTH)
     assert r.status_code == 409 and "capture store" in r.json()["detail"]
     assert (objects / "cap.zarr" / "zarr.json").is_file()
+
+
+def test_export_streams_the_store_as_a_zip_that_opens_as_the_same_store(client, objects, tmp_path):
+    import io
+    import zipfile
+
+    import numpy as np
+
+    r = client.get("/v1/objects/a/export")  # reading: no token
+    assert r.status_code == 200 and r.headers["content-type"] == "application/zip"
+    assert r.headers["content-disposition"] == 'attachment; filename="a.zarr.zip"'
+    with zipfile.ZipFile(io.BytesIO(r.content)) as zf:
+        assert zf.testzip() is None
+        names = zf.namelist()
+        assert "a.zarr/zarr.json" in names and all(n.startswith("a.zarr/") for n in names)
+        zf.extractall(tmp_path / "unpacked")
+    on_disk = sorted(p.relative_to(objects).as_posix() for p in (objects / "a.zarr").rglob("*") if p.is_file())
+    assert sorted(names) == on_disk
+    a = zarr.open_group(str(objects / "a.zarr"), mode="r")
+    b = zarr.open_group(str(tmp_path / "unpacked" / "a.zarr"), mode="r")
+    np.testing.assert_array_equal(a["pca/basis"][...], b["pca/basis"][...])
+    assert client.get("/v1/objects/a/export").content == r.content  # same store, same bytes
+
+
+def test_export_is_bounded_and_refused_while_a_job_writes(objects):
+    small = RenderSettings(stores_dir=str(objects), token=TOKEN, max_export_bytes=10_000)
+    with TestClient(create_app(small)) as c:
+        r = c.get("/v1/objects/a/export")
+        assert r.status_code == 413 and "larger than this service exports" in r.json()["detail"]
+        assert c.get("/v1/objects/nope/export").status_code == 404
+        assert c.get("/v1/objects/..%2Fa/export").status_code in (404, 422)
+    _partial(objects, "b", "job5", "running")
+    with TestClient(create_app(RenderSettings(stores_dir=str(objects)))) as c:
+        r = c.get("/v1/objects/b/export")
+        assert r.status_code == 409 and "job job5 is writing" in r.json()["detail"]
+
+
+def test_delete_waits_for_an_export_being_streamed(objects):
+    """While a download of the store is still being sent, delete and rename answer 409; after it, they work."""
+    with TestClient(create_app(RenderSettings(stores_dir=str(objects), token=TOKEN))) as c:
+        with c.stream("GET", "/v1/objects/a/export") as r:
+            assert r.status_code == 200
+            chunks = r.iter_bytes()
+            first = next(chunks)
+            assert first.startswith(b"PK")
+            d = c.delete("/v1/objects/a", headers=AUTH)
+            assert d.status_code == 409 and "being exported" in d.json()["detail"]
+            rest = b"".join(chunks)
+        assert len(first + rest) > 10_000
+        assert c.delete("/v1/objects/a", headers=AUTH).status_code == 200

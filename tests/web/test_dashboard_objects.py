@@ -155,6 +155,22 @@ def test_delete_asks_then_the_object_is_gone_everywhere(page, real, artifacts_di
     assert httpx.get(f"{base}/api/quality/can").status_code == 404
 
 
+def test_export_downloads_the_store_as_a_zip(page, real, tmp_path):
+    import zipfile
+
+    page.goto("/#/objects/can")
+    with page.expect_download() as dl:
+        page.click("#export-object")
+    assert dl.value.suggested_filename == "can.zarr.zip"
+    path = tmp_path / "can.zip"
+    dl.value.save_as(path)
+    with zipfile.ZipFile(path) as zf:
+        assert zf.testzip() is None and "can.zarr/zarr.json" in zf.namelist()
+        zf.extractall(tmp_path / "unpacked")
+    got = zarr.open_group(str(tmp_path / "unpacked" / "can.zarr"), mode="r")
+    assert got.attrs["provenance"]["capture_session"] == "s1"
+
+
 def test_delete_is_refused_while_a_job_writes_the_object(page, real):
     base, objects = real
     partial = objects / "can.zarr.partial-job77"  # a job's store being written (pipeline.stages.partial_path)

@@ -34,6 +34,7 @@ export const JOBS = {
 export const RENDER = {
   objects: "/v1/objects",            // GET: {objects: [...]}
   object: (id) => `/v1/objects/${encodeURIComponent(id)}`, // GET, DELETE (token): ObjectDetail with the quality report; DELETE removes the store
+  exportZip: (id) => `/v1/objects/${encodeURIComponent(id)}/export`, // GET: the store as a zip (a download link)
   rename: (id) => `/v1/objects/${encodeURIComponent(id)}/rename`, // POST {name} (token): never replaces
   renders: (id) => `/v1/objects/${encodeURIComponent(id)}/renders`, // POST RenderRequest; ?alpha=true: RGBA PNG
 };

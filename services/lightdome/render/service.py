@@ -7,6 +7,8 @@ Endpoints (reading needs no token; a render costs CPU, so it needs the token whe
 * ``GET /v1/objects/{id}`` — attributes and the quality report of one store
 * ``DELETE /v1/objects/{id}`` and ``POST /v1/objects/{id}/rename`` (token) — remove or rename a store;
   409 while a job writes it (:mod:`lightdome.stores.objects`)
+* ``GET /v1/objects/{id}/export`` — the store as a zip stream (``<id>.zarr/...``), up to
+  ``max_export_bytes``; ``max_exports`` at a time
 * ``POST /v1/objects/{id}/renders`` — body :class:`~lightdome.models.render_request.RenderRequest`;
   returns PNG (default), EXR or .npy (float32, linear) by ``?format=png|exr|npy`` or the Accept header;
   ``?alpha=true`` adds the object mask as an alpha channel (RGBA PNG: 255 object, 0 background). The
@@ -28,18 +30,17 @@ from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import Counter, Gauge, Histogram
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, Field
 
 from lightdome.common.observability import instrument
-from lightdome.common.security import NAME_PATTERN, install_guard, token_dependency, validate_name
+from lightdome.common.security import install_guard, token_dependency, validate_name
 from lightdome.common.settings import ServiceSettings
-from lightdome.models.api import error_responses
 from lightdome.models.render_request import RenderRequest
-from lightdome.stores import objects as object_stores
 
 from . import output
 from .btfdata import DamagedStore, NotABTFStore, StoreCache, coverage
 from .engine import RenderInputError, render
+from .objects import add_object_routes
 from .raster import shared_rasterizer
 
 
@@ -51,6 +52,8 @@ class RenderSettings(ServiceSettings):
     retry_after_s: int = Field(1, ge=1, description="Retry-After of a 503")
     max_pixels: int = Field(2048 * 2048, gt=0, description="largest width×height served")
     max_body_bytes: int = Field(96 * 1024 * 1024, gt=0, description="uploaded 'vertices' can be large")
+    max_export_bytes: int = Field(8 * 1024**3, gt=0, description="largest store GET .../export sends")
+    max_exports: int = Field(2, ge=1, le=64, description="exports streaming at once; beyond: 503")
     coverage_threshold_deg: float = Field(25.0, gt=0, le=180, description="X-Lightdome-Coverage says "
                                           "outside=true beyond this angle to the captured directions")
 
@@ -78,27 +81,6 @@ class ObjectList(BaseModel):
 
 class ObjectDetail(ObjectSummary):
     attrs: dict = Field(default_factory=dict)
-
-
-class RenameRequest(BaseModel):
-    """Body of ``POST /v1/objects/{id}/rename``."""
-
-    model_config = ConfigDict(extra="forbid")
-    name: str = Field(..., description="the new object name (the store becomes <name>.zarr)",
-                      pattern=NAME_PATTERN, max_length=64)
-
-    @field_validator("name")
-    @classmethod
-    def _safe(cls, v: str) -> str:
-        return validate_name(v, "object name")
-
-
-class ObjectChange(BaseModel):
-    """What a delete or rename did."""
-
-    id: str = Field(..., description="the object's name now (deleted: the name it had)")
-    action: str = Field(..., description="'deleted' or 'renamed'")
-    previous_id: str | None = Field(None, description="rename: the name it had")
 
 
 class Health(BaseModel):
@@ -234,39 +216,7 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
         attrs = _open_attrs(oid)
         return ObjectDetail(**_summary_from_attrs(oid, attrs), attrs=_json_safe(attrs))
 
-    changes = threading.Lock()  # one delete or rename at a time in this service
-
-    def _change(fn, *names: str) -> None:
-        try:
-            with changes:
-                fn()
-        except object_stores.StoreMissing as exc:
-            raise HTTPException(404, str(exc)) from exc
-        except (object_stores.StoreBusy, object_stores.StoreExists) as exc:
-            raise HTTPException(409, str(exc)) from exc
-        finally:
-            for n in names:  # the listing, attributes and loaded data of both names are stale now
-                cache.forget(n)
-
-    @app.delete("/v1/objects/{object_id}", response_model=ObjectChange, dependencies=[auth],
-                responses=error_responses(401, 404, 409, 422, e409="a job is writing this object, or it "
-                                          "is a capture store"))
-    def delete_object(object_id: str) -> ObjectChange:
-        """Remove the object's store: renamed out of sight at once, then deleted from the disk."""
-        oid = _object_id(object_id)
-        _change(lambda: object_stores.delete(cache.root, oid), oid)
-        return ObjectChange(id=oid, action="deleted")
-
-    @app.post("/v1/objects/{object_id}/rename", response_model=ObjectChange, dependencies=[auth],
-              responses=error_responses(401, 404, 409, 422, e409="the new name is taken, or a job is "
-                                        "writing either name"))
-    def rename_object(object_id: str, body: RenameRequest) -> ObjectChange:
-        """Give the object's store a new name; never replaces an existing object."""
-        oid = _object_id(object_id)
-        if body.name == oid:
-            raise HTTPException(409, f"object {oid!r} already has that name")
-        _change(lambda: object_stores.rename(cache.root, oid, body.name), oid, body.name)
-        return ObjectChange(id=body.name, action="renamed", previous_id=oid)
+    add_object_routes(app, settings, cache, auth, _object_id)  # delete, rename, export
 
     @app.post("/v1/objects/{object_id}/renders", dependencies=[auth],
               responses={200: {"content": {m: {} for m in output.FORMATS.values()},

@@ -1,7 +1,8 @@
 // Objects page: the BTF stores, their provenance and their compression table beside the paper's; rename and
-// delete (token; each asks first in a dialog, and the render service refuses while a job writes the object).
+// delete (token; each asks first in a dialog, and the render service refuses while a job writes the object);
+// export, a plain download link of the store as a zip.
 import { call, fmtNum, h, toast } from "../api.js";
-import { GATEWAY, RENDER } from "../endpoints.js";
+import { GATEWAY, RENDER, api } from "../endpoints.js";
 import { renderReport } from "./jobs.js";
 
 // The paper's can (72 images): images per patch and channel.
@@ -101,6 +102,7 @@ export function mount(main, ctx, args = []) {
     detail.replaceChildren(h("p", { class: "muted" }, `Loading ${id}…`));
     const actions = h("div", { class: "row" },
       h("a", { href: `#/render/${encodeURIComponent(id)}`, id: "render-link" }, "Render this object →"),
+      h("a", { href: api("render", RENDER.exportZip(id)), download: `${id}.zarr.zip`, id: "export-object" }, "Export (zip)"),
       h("button", { type: "button", id: "rename-object", onclick: () => rename(id) }, "Rename…"),
       h("button", { type: "button", id: "delete-object", class: "danger", onclick: () => remove(id) }, "Delete…"));
     try {
