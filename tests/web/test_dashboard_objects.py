@@ -290,3 +290,22 @@ def test_a_finished_job_links_to_render_its_object(browser, stack, artifacts_dir
     finally:
         ctx.close()
     assert not errors, errors
+
+
+def test_jobs_page_opens_with_the_session_of_its_link(browser, stack):
+    """#/jobs/<session> (the next step a capture page can link to) chooses that session in the form."""
+    import httpx as client
+
+    r = client.post(f"{stack.web}/api/rig/v1/sessions", json={"name": "done-s", "plan": "tiny-6"}, headers=AUTH)
+    assert r.status_code == 200, r.text
+    wait_for(lambda: client.get(f"{stack.web}/api/rig/v1/sessions/done-s").json()["state"] == "finished", 30,
+             what="the session")
+    ctx, page, errors = open_page(browser, stack.web)
+    try:
+        page.goto("/#/jobs/done-s")
+        expect(page.locator("#job-capture")).to_have_value("done-s")
+        page.goto("/#/jobs/never-ran")
+        expect(page.locator("#job-error")).to_contain_text("never-ran is not a finished capture")
+    finally:
+        ctx.close()
+    assert not errors, errors

@@ -73,7 +73,8 @@ export function renderLink(j, id) {
   return h("a", { href: `#/render/${encodeURIComponent(obj)}`, class: "next", id, "data-render": obj }, "Render →");
 }
 
-export function mount(main) {
+// #/jobs/<session>: the Process form opens with that finished session chosen (the Capture page's next step)
+export function mount(main, ctx, args = []) {
   const captureSel = h("select", { id: "job-capture" });
   const objectIn = h("input", { id: "job-object", type: "text", placeholder: "same as the session", pattern: "[A-Za-z0-9][A-Za-z0-9._-]{0,63}" });
   const paramsIn = h("input", { id: "job-params", type: "text", size: 40, placeholder: '{"max_rank": 16}  (optional; defaults follow the capture)' });
@@ -106,7 +107,8 @@ export function mount(main) {
     try {
       const body = await call("rig", RIG.sessions);
       const list = (Array.isArray(body) ? body : body.sessions || []).filter((s) => s.state === "finished" && s.exit_status === "success");
-      captureSel.replaceChildren(...list.map((s) => { const id = s.name ?? s.id; return h("option", { value: id }, id); }));
+      captureSel.replaceChildren(...list.map((s) => { const id = s.name ?? s.id; return h("option", { value: id, selected: id === args[0] }, id); }));
+      if (args[0] && captureSel.value !== args[0]) formErr.textContent = `Session ${args[0]} is not a finished capture that can be processed.`;
     } catch { captureSel.replaceChildren(h("option", { value: "" }, "rig service unavailable")); }
   }
 
