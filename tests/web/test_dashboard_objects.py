@@ -191,7 +191,8 @@ def wait_idle(page):
 
 
 def renders_after(page, n: int):
-    page.wait_for_function(f"Number(document.querySelector('#render-img').dataset.renders) > {n}")
+    # the page may not be mounted yet right after goto: no element is no render yet
+    page.wait_for_function(f"Number(document.querySelector('#render-img')?.dataset.renders ?? 0) > {n}")
     wait_idle(page)
     return int(page.locator("#render-img").get_attribute("data-renders"))
 
