@@ -100,7 +100,7 @@ export function mount(main, ctx, args = []) {
   async function show(id) {
     shown = id;
     detail.replaceChildren(h("p", { class: "muted" }, `Loading ${id}…`));
-    const actions = h("div", { class: "row" },
+    const actions = h("div", { class: "row actions" },
       h("a", { href: `#/render/${encodeURIComponent(id)}`, id: "render-link" }, "Render this object →"),
       h("a", { href: api("render", RENDER.exportZip(id)), download: `${id}.zarr.zip`, id: "export-object" }, "Export (zip)"),
       h("button", { type: "button", id: "rename-object", onclick: () => rename(id) }, "Rename…"),
