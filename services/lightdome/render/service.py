@@ -5,6 +5,10 @@ Endpoints (reading needs no token; a render costs CPU, so it needs the token whe
 * ``GET /healthz``
 * ``GET /v1/objects`` — the stores with a summary each
 * ``GET /v1/objects/{id}`` — attributes and the quality report of one store
+* ``DELETE /v1/objects/{id}`` and ``POST /v1/objects/{id}/rename`` (token) — remove or rename a store;
+  409 while a job writes it (:mod:`lightdome.stores.objects`)
+* ``GET /v1/objects/{id}/export`` — the store as a zip stream (``<id>.zarr/...``), up to
+  ``max_export_bytes``; ``max_exports`` at a time
 * ``POST /v1/objects/{id}/renders`` — body :class:`~lightdome.models.render_request.RenderRequest`;
   returns PNG (default), EXR or .npy (float32, linear) by ``?format=png|exr|npy`` or the Accept header;
   ``?alpha=true`` adds the object mask as an alpha channel (RGBA PNG: 255 object, 0 background). The
@@ -36,6 +40,7 @@ from lightdome.models.render_request import RenderRequest
 from . import output
 from .btfdata import DamagedStore, NotABTFStore, StoreCache, coverage
 from .engine import RenderInputError, render
+from .objects import add_object_routes
 from .raster import shared_rasterizer
 
 
@@ -47,6 +52,8 @@ class RenderSettings(ServiceSettings):
     retry_after_s: int = Field(1, ge=1, description="Retry-After of a 503")
     max_pixels: int = Field(2048 * 2048, gt=0, description="largest width×height served")
     max_body_bytes: int = Field(96 * 1024 * 1024, gt=0, description="uploaded 'vertices' can be large")
+    max_export_bytes: int = Field(8 * 1024**3, gt=0, description="largest store GET .../export sends")
+    max_exports: int = Field(2, ge=1, le=64, description="exports streaming at once; beyond: 503")
     coverage_threshold_deg: float = Field(25.0, gt=0, le=180, description="X-Lightdome-Coverage says "
                                           "outside=true beyond this angle to the captured directions")
 
@@ -208,6 +215,8 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
         oid = _object_id(object_id)
         attrs = _open_attrs(oid)
         return ObjectDetail(**_summary_from_attrs(oid, attrs), attrs=_json_safe(attrs))
+
+    add_object_routes(app, settings, cache, auth, _object_id)  # delete, rename, export
 
     @app.post("/v1/objects/{object_id}/renders", dependencies=[auth],
               responses={200: {"content": {m: {} for m in output.FORMATS.values()},
