@@ -90,6 +90,8 @@ def test_whole_flow_capture_process_object_render(page, stack, artifacts_dir):
     expect(page.locator("#progress-text")).to_contain_text("Frame 6 of 6")
     expect(page.locator("#frames img")).to_have_count(6)
     expect(page.locator("#latest-img")).to_be_visible()
+    # the next step: the Process form with this session chosen
+    expect(page.locator("#process-next")).to_have_attribute("href", "#/jobs/flow1")
     page.screenshot(path=str(artifacts_dir / "capture.png"), full_page=True)
 
     submit_job(page, "flow1", "can1")  # the token is kept for the browser session: no prompt this time

@@ -26,6 +26,8 @@ export function mount(main, ctx, [linked] = []) {
   const progress = h("progress", { id: "progress", max: 1, value: 0, "aria-label": "capture progress" });
   const progText = h("p", { id: "progress-text", "aria-live": "polite" }, "No session running.");
   const reason = h("p", { id: "session-reason", class: "error", role: "alert" });
+  // the next step once a session has succeeded: the Jobs page's Process form with this session chosen
+  const nextStep = h("a", { class: "next", id: "process-next", hidden: true }, "Process →");
   const streamState = h("span", { class: "muted", id: "stream-state" });
   const pauseBtn = h("button", { type: "button", id: "pause", onclick: () => action("pause") }, "Pause");
   const resumeBtn = h("button", { type: "button", id: "resume", onclick: () => action("resume") }, "Resume");
@@ -50,7 +52,7 @@ export function mount(main, ctx, [linked] = []) {
         estimate, h("div", { class: "row" }, startBtn), formErr),
       h("div", { class: "card", id: "session-card" },
         h("h2", {}, "Session ", h("span", { id: "session-id" }, ""), " ", stateEl, " ", streamState),
-        progress, progText, reason,
+        progress, progText, reason, nextStep,
         h("div", { class: "row" }, pauseBtn, resumeBtn, abortBtn),
         latest)),
     h("div", { class: "card" }, h("h2", {}, "Frames so far"), grid),
@@ -170,6 +172,8 @@ export function mount(main, ctx, [linked] = []) {
     const active = ACTIVE.has(state);
     progText.textContent = `Frame ${done} of ${nFrames}` + (active ? ` · ETA ${fmtSeconds(p.eta_s)}` : "");
     reason.textContent = s.reason ? `Reason: ${s.reason}` : "";
+    nextStep.hidden = exit !== "success" || !s.name;
+    if (s.name) nextStep.href = `#/jobs/${encodeURIComponent(s.name)}`;
     pauseBtn.disabled = state !== "running";
     resumeBtn.disabled = !(state === "paused" || exit === "fail" || exit === "abort");
     abortBtn.disabled = !active;
