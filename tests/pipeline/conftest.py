@@ -66,6 +66,7 @@ class Worker:
             except subprocess.TimeoutExpired:
                 self.kill(signal.SIGKILL)
                 self.proc.wait(5)
+        self.kill(signal.SIGKILL)  # whatever outlived its main process (a test may kill only that)
         self.log.close()
 
 
@@ -74,9 +75,9 @@ def workers(redis_url, key_prefix, artifacts_dir):
     """Start workers with ``workers(n)``; all are stopped at the end of the test."""
     started: list[Worker] = []
 
-    def start(n: int = 1) -> list[Worker]:
+    def start(n: int = 1, visibility_timeout: float = 8) -> list[Worker]:
         new = [Worker(redis_url, key_prefix, artifacts_dir / f"worker-{len(started) + i}.log",
-                      f"w{len(started) + i}-{key_prefix}") for i in range(n)]
+                      f"w{len(started) + i}-{key_prefix}", visibility_timeout) for i in range(n)]
         started.extend(new)
         return new
 

@@ -1,10 +1,13 @@
-"""Jobs on real Redis with real ``lightdome worker`` subprocesses: end to end, a SIGKILL mid-chord,
+"""Jobs on real Redis with real ``lightdome worker`` subprocesses: end to end, a worker's main process
+SIGKILLed mid-chord,
 bad input, and the job API."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import signal
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -31,24 +34,40 @@ def _spec(cap: dict, out: Path, **params) -> dict:
                       params=PipelineParams(**{**SMALL, **params})).model_dump()
 
 
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _blocks_reported(board, job: str) -> Counter:
+    return Counter(e["block"] for e in board.events(job) if e["kind"] == "block")
+
+
 @pytest.mark.slow
-def test_killed_worker_job_finishes_and_equals_uninterrupted_run(synth_capture, workers, redis_url,
-                                                                  key_prefix, tmp_path):
+def test_worker_main_process_killed_mid_chord_job_finishes_and_equals_an_unkilled_run(
+        synth_capture, workers, redis_url, key_prefix, tmp_path):
     from lightdome.pipeline.tasks import make_celery, submit
 
-    # the visibility timeout must exceed the longest task, or Redis redelivers a task still running
-    settings = PipelineSettings(redis_url=redis_url, prefix=key_prefix, visibility_timeout_s=15)
+    settings = PipelineSettings(redis_url=redis_url, prefix=key_prefix)
     app = make_celery(settings)
     board = open_board(settings.board_url, key_prefix)
     before = digest(synth_capture["capture"])
     (w0,) = workers(1)
     killed = submit(app, board, _spec(synth_capture, tmp_path / "killed.zarr", fault_delay_s=1.0))
     wait_for(lambda: board.get(killed)["blocks_done"] >= 1, 120, what="the first block of the chord")
-    w0.kill(signal.SIGKILL)  # the worker and its pool child, mid-chord
+    os.kill(w0.proc.pid, signal.SIGKILL)  # the main process only, as an OOM killer would
     w0.proc.wait(10)
     assert board.get(killed)["blocks_done"] < board.get(killed)["n_blocks"]
-    workers(2)
-    plain = submit(app, board, _spec(synth_capture, tmp_path / "plain.zarr", fault_delay_s=1.0))
+    # its pool child must not go on beside the redelivered copy (Celery sets PDEATHSIG)
+    wait_for(lambda: not _group_alive(w0.proc.pid), 30, what="the pool child to die with its parent")
+    # The survivors' visibility timeout (3 s) is shorter than each block of the plain job (4 s): their
+    # renewed leases must keep those tasks from being redelivered while they run, and the dead worker's
+    # task still comes back (3 s after its last renewal).
+    workers(2, visibility_timeout=3)
+    plain = submit(app, board, _spec(synth_capture, tmp_path / "plain.zarr", fault_delay_s=4.0))
     for job in (killed, plain):
         wait_for(lambda j=job: board.get(j)["state"] in ("succeeded", "failed"), 180, what=f"job {job}")
         assert board.get(job)["state"] == "succeeded", board.get(job)["error"]
@@ -59,6 +78,30 @@ def test_killed_worker_job_finishes_and_equals_uninterrupted_run(synth_capture, 
     assert digest(synth_capture["capture"]) == before  # the capture is only read
     kinds = {e["kind"] for e in board.events(killed)}
     assert {"state", "stage", "block"} <= kinds
+    n = board.get(plain)["n_blocks"]
+    assert _blocks_reported(board, plain) == Counter(range(n)), "a live worker's block was redelivered"
+    assert not [e for e in board.events(plain) if "redelivered" in e["message"]]
+
+
+def test_a_lease_renews_only_messages_still_unacknowledged(redis_url, key_prefix):
+    import redis
+
+    from lightdome.pipeline.leases import UNACKED_INDEX, LeaseKeeper
+
+    r = redis.Redis.from_url(redis_url)
+    index = f"{key_prefix}:{UNACKED_INDEX}"
+    r.zadd(index, {"held": 1.0, "other": 1.0})
+    keeper = LeaseKeeper(redis_url, f"{key_prefix}:", interval=1)
+    try:
+        keeper.hold("held")
+        keeper.hold("acked")  # acknowledged before the first renewal: kombu removed it from the index
+        keeper.renew()
+        assert r.zscore(index, "held") > 1.0 and r.zscore(index, "other") == 1.0
+        assert r.zscore(index, "acked") is None, "a renewal re-added an acknowledged message"
+        assert keeper.held() == {"held"}
+    finally:
+        keeper.stop()
+        r.delete(index)
 
 
 def test_bad_input_fails_with_a_clear_reason_and_leaves_the_capture(synth_capture, tmp_path):

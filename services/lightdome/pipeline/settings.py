@@ -29,8 +29,9 @@ class PipelineSettings(ServiceSettings):
                         description="queue name and Redis key prefix, so several installations (or tests) "
                                     "share one Redis without colliding (LIGHTDOME_PREFIX)")
     visibility_timeout_s: float = Field(
-        float(_env("LIGHTDOME_VISIBILITY_TIMEOUT", 600)), gt=0,
-        description="Redis: an unacknowledged task (its worker died) is redelivered after this")
+        float(_env("LIGHTDOME_VISIBILITY_TIMEOUT", 30)), gt=0,
+        description="Redis: the task of a worker that died is redelivered this long after its last lease "
+                    "renewal (LIGHTDOME_VISIBILITY_TIMEOUT; a live worker renews every timeout/6, at most 5 s)")
     task_time_limit_s: float = Field(1800, gt=0, description="hard time limit of one task")
     task_soft_time_limit_s: float = Field(1700, gt=0, description="soft time limit of one task")
     data_root: str | None = Field(default_factory=lambda: _env("LIGHTDOME_DATA_ROOT"),

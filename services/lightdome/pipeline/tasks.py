@@ -2,7 +2,7 @@
 
 A job is ``chain(prepare, silhouettes, carve, align, patches, chord([block 0..n-1], fill), finalise)``.
 Every task is idempotent (it rewrites the same chunks of the BTF store), acknowledged late (a worker that
-dies mid-task leaves its message to be redelivered), retried on transient errors and time-limited. Bad
+dies mid-task leaves its message to be redelivered a visibility timeout later; :mod:`.leases`), retried on transient errors and time-limited. Bad
 input raises :class:`~lightdome.pipeline.stages.JobInputError`: the job fails with that message and is
 not retried. Progress goes to the job board (:mod:`lightdome.pipeline.board`).
 """
@@ -17,6 +17,7 @@ from celery.exceptions import Ignore, Retry, SoftTimeLimitExceeded
 from lightdome.models.jobs import STAGES
 from lightdome.pipeline import stages
 from lightdome.pipeline.board import JobBoard, open_board
+from lightdome.pipeline.leases import LeaseStep
 from lightdome.pipeline.settings import PipelineSettings
 from lightdome.stores.damage import DamagedStore
 
@@ -35,7 +36,8 @@ def make_celery(settings: PipelineSettings) -> Celery:
 
         Path(settings.data_dir).mkdir(parents=True, exist_ok=True)
     # a dead worker's unacknowledged task comes back after visibility_timeout; sweep for such tasks often
-    # enough that the timeout, not kombu's default ~100 s sweep period, decides how soon
+    # enough that the timeout, not kombu's default ~100 s sweep period, decides how soon. A live worker
+    # renews its own tasks (leases.LeaseStep), so the timeout need not outlast the longest task.
     transport = {}
     if settings.broker.startswith(("redis://", "rediss://")):
         transport = {"visibility_timeout": settings.visibility_timeout_s,
@@ -71,6 +73,7 @@ def make_celery(settings: PipelineSettings) -> Celery:
         result_backend_max_retries=60,
     )
     _register(app)
+    app.steps["worker"].add(LeaseStep)
     app.lightdome_settings = settings
     return app
 
