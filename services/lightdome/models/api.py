@@ -7,9 +7,10 @@ limit, a bad name) answer 422 with a sentence, so ``detail`` is either.
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, ValidationError
 
 
 class ErrorResponse(BaseModel):
@@ -22,10 +23,13 @@ class ErrorResponse(BaseModel):
 
 # What each status code means across the services (docs/rig.md, docs/dashboard.md).
 STATUS_MEANING = {
+    400: "bad request: a Host this service does not answer to, or input that cannot work",
     401: "no or a wrong bearer token",
+    403: "cross-origin request refused",
     404: "no such thing",
     409: "conflicts with the current state",
     413: "request body too large",
+    415: "a state-changing request with a form or text/plain body and no token",
     422: "invalid input",
     502: "a backend cannot be reached",
     503: "not available now",
@@ -43,4 +47,84 @@ def error_responses(*codes: int, **meanings: str) -> dict[int | str, dict[str, A
     return out
 
 
-__all__ = ["ErrorResponse", "error_responses", "STATUS_MEANING"]
+def validation_detail(exc: ValidationError) -> list[dict[str, Any]]:
+    """A pydantic error as the ``detail`` list FastAPI answers; without the inputs when they are not text
+    (bytes that are not UTF-8 cannot go into JSON)."""
+    try:
+        return json.loads(exc.json(include_url=False))
+    except ValueError:
+        return json.loads(exc.json(include_url=False, include_input=False))
+
+
+_BODY_MODELS: dict[str, type[BaseModel]] = {}
+
+
+def json_body(model: type[BaseModel]) -> dict[str, Any]:
+    """``openapi_extra=`` for a route that reads and validates its JSON body itself (so the Guard's checks
+    come first): the OpenAPI still says what the body is. :func:`document_errors` adds the schema."""
+    _BODY_MODELS[model.__name__] = model
+    return {"requestBody": {"required": True, "content": {"application/json": {
+        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}
+
+
+def _add_body_models(schemas: dict[str, Any], doc: dict[str, Any]) -> None:
+    text = str(doc.get("paths", {}))
+    for name, model in _BODY_MODELS.items():
+        if name not in schemas and f"#/components/schemas/{name}'" in text:
+            schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for sub, sub_schema in schema.pop("$defs", {}).items():
+                schemas.setdefault(sub, sub_schema)
+            schemas[name] = schema
+
+
+SAFE_METHODS = ("get", "head", "options")
+# What the Guard in front of every service (lightdome.common.security) can answer before a route runs.
+GUARD_ANY = (400,)
+GUARD_WRITE = (401, 403, 413, 415)
+
+
+def document_errors(app, *codes: int) -> None:
+    """Make ``app``'s OpenAPI document every error a route can answer, with :class:`ErrorResponse`.
+
+    Added to each operation where it has none of its own: the Guard's codes (400; and 401, 403, 413, 415 on
+    every method but GET/HEAD/OPTIONS); 404 where the path has parameters; 422 where there is any input
+    (replacing FastAPI's ``HTTPValidationError``, as a service's own 422 carries a sentence); and ``codes``
+    (what the service's routes answer: 409, 503 ...) on all. Applied to the generated document,
+    so every route counts, whenever it was added.
+    """
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            _add_errors(build(), codes)
+        return app.openapi_schema
+
+    app.openapi = openapi
+
+
+def _add_errors(doc: dict[str, Any], codes: tuple[int, ...]) -> None:
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    schemas.setdefault("ErrorResponse", ErrorResponse.model_json_schema(ref_template="#/components/schemas/{model}"))
+    ref = {"$ref": "#/components/schemas/ErrorResponse"}
+    _add_body_models(schemas, doc)
+    for path, item in doc.get("paths", {}).items():
+        for method, op in item.items():
+            if not isinstance(op, dict) or "responses" not in op:
+                continue
+            write = method not in SAFE_METHODS
+            wanted = [*GUARD_ANY, *(GUARD_WRITE if write else ()), *codes]
+            if "{" in path:
+                wanted.append(404)
+            if op.get("parameters") or op.get("requestBody"):
+                wanted.append(422)
+            responses = op["responses"]
+            for code in wanted:
+                responses.setdefault(str(code), {"description": STATUS_MEANING.get(code, "error"),
+                                                 "content": {"application/json": {"schema": ref}}})
+            v422 = responses.get("422", {}).get("content", {}).get("application/json", {})
+            if v422.get("schema", {}).get("$ref", "").endswith("/HTTPValidationError"):
+                v422["schema"] = ref  # a service's own 422 says what is wrong in a sentence
+
+
+__all__ = ["ErrorResponse", "error_responses", "document_errors", "json_body", "validation_detail",
+           "STATUS_MEANING"]

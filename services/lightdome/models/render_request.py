@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 MAX_PIXELS = 2048 * 2048
 
@@ -20,6 +20,17 @@ Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 MAX_COORD_MM = 1e6  # camera and lamp coordinates: within a kilometre (squares stay far from overflow)
 BoundedVec3 = Annotated[list[Annotated[float, Field(ge=-MAX_COORD_MM, le=MAX_COORD_MM)]],
                         Field(min_length=3, max_length=3)]
+
+
+def _nonzero(v: list[float]) -> list[float]:
+    if math.hypot(*v) < 1e-9:
+        raise ValueError("an axis needs a direction: its length must not be zero")
+    return v
+
+
+# deformation axes: any length (they are normalised) but bounded and not zero, so products stay finite
+Axis = Annotated[BoundedVec3, AfterValidator(_nonzero)]
+Factor = Annotated[float, Field(ge=-1000, le=1000)]
 
 
 class CameraSpec(BaseModel):
@@ -84,7 +95,7 @@ class Bend(_Op):
 
     op: Literal["bend"]
     angle_deg: float = Field(..., ge=-360, le=360)
-    axis: Vec3 = Field(default_factory=lambda: [1.0, 0.0, 0.0])
+    axis: Axis = Field(default_factory=lambda: [1.0, 0.0, 0.0])
 
 
 class Twist(_Op):
@@ -92,7 +103,7 @@ class Twist(_Op):
 
     op: Literal["twist"]
     angle_deg: float = Field(..., ge=-1080, le=1080)
-    axis: Vec3 = Field(default_factory=lambda: [0.0, 1.0, 0.0])
+    axis: Axis = Field(default_factory=lambda: [0.0, 1.0, 0.0])
 
 
 class Taper(_Op):
@@ -100,19 +111,19 @@ class Taper(_Op):
 
     op: Literal["taper"]
     factor: float = Field(..., gt=0, le=10)
-    axis: Vec3 = Field(default_factory=lambda: [0.0, 1.0, 0.0])
+    axis: Axis = Field(default_factory=lambda: [0.0, 1.0, 0.0])
 
 
 class Scale(_Op):
     op: Literal["scale"]
-    factor: Vec3 | float = 1.0
+    factor: Annotated[list[Factor], Field(min_length=3, max_length=3)] | Factor = 1.0
 
 
 class Vertices(_Op):
     """Replace vertex positions (object frame, mm) for the stored topology."""
 
     op: Literal["vertices"]
-    positions: list[Vec3] = Field(..., max_length=2_000_000)
+    positions: list[BoundedVec3] = Field(..., max_length=2_000_000)
 
 
 DeformOp = Annotated[Bend | Twist | Taper | Scale | Vertices, Field(discriminator="op")]

@@ -16,6 +16,7 @@ from sse_starlette.sse import EventSourceResponse
 
 from lightdome.common.observability import instrument
 from lightdome.common.security import install_guard, token_dependency
+from lightdome.models.api import document_errors
 from lightdome.models.jobs import STAGES, JobList, JobRequest, JobState, JobStatus
 from lightdome.pipeline.board import TERMINAL, open_board
 from lightdome.pipeline.settings import PipelineSettings
@@ -147,6 +148,7 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
     app = FastAPI(title="lightdome pipeline jobs", version="1",
                   description="Processing jobs: capture store + range scan -> BTF store.")
     install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
+    document_errors(app, 409)  # every status a route can answer, in the OpenAPI
     auth = token_dependency(settings.token)
     state: dict = {}
 

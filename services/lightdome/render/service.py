@@ -31,6 +31,7 @@ from pydantic import BaseModel, Field
 from lightdome.common.observability import instrument
 from lightdome.common.security import install_guard, token_dependency, validate_name
 from lightdome.common.settings import ServiceSettings
+from lightdome.models.api import document_errors
 from lightdome.models.render_request import RenderRequest
 
 from . import output
@@ -138,6 +139,7 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
     app = FastAPI(title="lightdome render service", version="1",
                   description="Renders BTF stores, deformed, under any camera and lamps (docs/render.md).")
     install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
+    document_errors(app, 409, 503)  # every status a route can answer, in the OpenAPI
     auth = Depends(token_dependency(settings.token))
     registry = instrument(app, "render")
     render_seconds = Histogram("lightdome_render_seconds", "successful renders: store read, render and "

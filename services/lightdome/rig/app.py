@@ -19,7 +19,7 @@ from lightdome.common.security import install_guard, token_dependency
 from lightdome.common.settings import ServiceSettings
 from lightdome.hardware.errors import BusError, MoveTimeout, SoftLimitError
 from lightdome.hardware.protocols import HardwareError
-from lightdome.models.api import error_responses
+from lightdome.models.api import document_errors, error_responses
 from lightdome.models.plan import BUILTIN_PLANS, CapturePlan, PlanEstimate, builtin_plan, estimate_plan
 from lightdome.models.rig_config import RigConfig
 from lightdome.models.session import (
@@ -73,6 +73,7 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
     app = FastAPI(title="lightdome rig", version="1",
                   description="Rig controller: servos, camera, scanner and capture sessions.", lifespan=lifespan)
     install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
+    document_errors(app, 409, 503, 504)  # every status a route can answer, in the OpenAPI
     # /metrics: request metrics plus the controller's own (frames, moves, sessions), once it has started
     registry = instrument(app, "rig")
     registry.register(Delegate(lambda: holder["ctl"].metrics.registry if "ctl" in holder else None))

@@ -61,7 +61,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from lightdome.common.observability import instrument
 from lightdome.common.security import install_guard, token_dependency
 from lightdome.common.settings import KEEP_ALIVE_S, ServiceSettings
-from lightdome.models.api import error_responses
+from lightdome.models.api import document_errors, error_responses
 from lightdome.models.dome import CameraInfo, DomeHealth, ExposureState, ScanTruth
 from lightdome.models.rig_config import RigConfig
 from lightdome.models.scene import Scene
@@ -387,6 +387,7 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
     app = FastAPI(title="lightdome simulated dome", version="1",
                   description="Camera, range scanner and world state of the simulated dome.")
     install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
+    document_errors(app, 409, 503)  # every status a route can answer, in the OpenAPI
     auth = token_dependency(settings.token)
     state: dict = {"world": world}
 

@@ -16,7 +16,6 @@ request). Everything else is the dashboard's static files from ``web/``.
 from __future__ import annotations
 
 import asyncio
-import json
 import logging
 import secrets
 import tempfile
@@ -34,7 +33,7 @@ from starlette.background import BackgroundTask
 
 from lightdome.common.observability import JsonFormatter, mount_metrics  # noqa: F401 (web/cli.py)
 from lightdome.common.security import install_guard, validate_name
-from lightdome.models.api import error_responses
+from lightdome.models.api import document_errors, error_responses, json_body, validation_detail
 from lightdome.models.gateway import AuthCheck, QualityPictures
 from lightdome.models.render_request import RenderRequest
 from lightdome.web.settings import BACKENDS, GatewaySettings
@@ -140,6 +139,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
     app = FastAPI(title="lightdome web gateway", version="1", lifespan=lifespan,
                   description=__doc__.split("\n\n")[0])
     install_guard(app, settings)  # Host, token, Origin and body size, before any body is read
+    document_errors(app, 502, 503, 504)  # every status a route can answer, in the OpenAPI
     app.state.settings = settings
 
     # ----------------------------------------------------------------- health, metrics, config
@@ -205,7 +205,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         return {"ok": True, "token_required": settings.token is not None}
 
     # ----------------------------------------------------------------- ground truth (sim mode)
-    @app.post("/api/truth", tags=["dashboard"], response_class=Response,
+    @app.post("/api/truth", tags=["dashboard"], response_class=Response, openapi_extra=json_body(TruthRequest),
               responses={200: {"content": {"image/png": {}}},
                          **error_responses(404, 422, 503, e404="the gateway is in hardware mode",
                                            e503="a ground-truth render is already running (Retry-After)")})
@@ -217,7 +217,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         try:
             body = TruthRequest.model_validate_json(await request.body())
         except ValidationError as exc:
-            return JSONResponse({"detail": json.loads(exc.json(include_url=False))}, status_code=422)
+            return JSONResponse({"detail": validation_detail(exc)}, status_code=422)
         scene = body.scene or settings.scene
         if scene is None:
             return _error(422, "no scene given and the gateway has no default scene (--scene)")
@@ -235,7 +235,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         return result
 
     # ----------------------------------------------------------------- capture -> job
-    @app.post("/api/process", tags=["dashboard"])
+    @app.post("/api/process", tags=["dashboard"], openapi_extra=json_body(ProcessRequest))
     async def process(request: Request):
         """Submit a processing job for a capture session: the gateway knows where stores live, so the
         dashboard names only the session and the object. Needs the token (forwarded to the job API).
@@ -249,7 +249,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
             validate_name(body.session, "session name")
             obj = validate_name(body.object or body.session, "object name")
         except ValidationError as exc:
-            return JSONResponse({"detail": json.loads(exc.json(include_url=False))}, status_code=422)
+            return JSONResponse({"detail": validation_detail(exc)}, status_code=422)
         except ValueError as exc:
             return _error(422, str(exc))
         urls = settings.backend_urls()
