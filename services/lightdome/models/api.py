@@ -67,14 +67,15 @@ def json_body(model: type[BaseModel]) -> dict[str, Any]:
         "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}
 
 
-def _add_body_models(schemas: dict[str, Any], doc: dict[str, Any]) -> None:
-    text = str(doc.get("paths", {}))
-    for name, model in _BODY_MODELS.items():
-        if name not in schemas and f"#/components/schemas/{name}'" in text:
-            schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
-            for sub, sub_schema in schema.pop("$defs", {}).items():
-                schemas.setdefault(sub, sub_schema)
-            schemas[name] = schema
+def _add_body_model(schemas: dict[str, Any], op: dict[str, Any]) -> None:
+    """The component schema (and its definitions) of a body declared with :func:`json_body`."""
+    body = op.get("requestBody", {}).get("content", {}).get("application/json", {}).get("schema", {})
+    name = body.get("$ref", "").rpartition("/")[2]
+    if name in _BODY_MODELS and name not in schemas:
+        schema = _BODY_MODELS[name].model_json_schema(ref_template="#/components/schemas/{model}")
+        for sub, sub_schema in schema.pop("$defs", {}).items():
+            schemas.setdefault(sub, sub_schema)
+        schemas[name] = schema
 
 
 SAFE_METHODS = ("get", "head", "options")
@@ -106,11 +107,11 @@ def _add_errors(doc: dict[str, Any], codes: tuple[int, ...]) -> None:
     schemas = doc.setdefault("components", {}).setdefault("schemas", {})
     schemas.setdefault("ErrorResponse", ErrorResponse.model_json_schema(ref_template="#/components/schemas/{model}"))
     ref = {"$ref": "#/components/schemas/ErrorResponse"}
-    _add_body_models(schemas, doc)
     for path, item in doc.get("paths", {}).items():
         for method, op in item.items():
             if not isinstance(op, dict) or "responses" not in op:
                 continue
+            _add_body_model(schemas, op)
             write = method not in SAFE_METHODS
             wanted = [*GUARD_ANY, *(GUARD_WRITE if write else ()), *codes]
             if "{" in path:
