@@ -5,7 +5,9 @@ Failures are collected, not raised, so one run lists every finding instead of sh
 
 from __future__ import annotations
 
+import os
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 
 import hypothesis
@@ -22,6 +24,8 @@ CHECKS = [status_code_conformance, content_type_conformance, response_schema_con
 # A backend that cannot be reached, a queue that is full, an upstream that did not answer in time are
 # honest answers where documented (status_code_conformance checks that); anything else 5xx is a bug.
 SERVER_ERRORS_ALLOWED = {502, 503, 504}
+# LIGHTDOME_FUZZ_EXPLORE=1: fresh random examples each run (to look for more; CI runs the fixed ones)
+EXPLORE = os.environ.get("LIGHTDOME_FUZZ_EXPLORE") == "1"
 
 
 @dataclass
@@ -29,6 +33,7 @@ class Findings:
     failures: dict[tuple[str, str], str] = field(default_factory=dict)  # (operation, what) -> one example
     calls: int = 0
     seconds: dict[str, float] = field(default_factory=dict)  # operation -> time spent on it
+    statuses: Counter = field(default_factory=Counter)  # status code -> answers
 
     def add(self, operation: str, what: str, example: str) -> None:
         self.failures.setdefault((operation, what), example)
@@ -37,13 +42,16 @@ class Findings:
         return "\n".join(f"{op}: {what}\n    {ex}" for (op, what), ex in sorted(self.failures.items()))
 
 
-def _strategy(operation, known: dict[str, list[str]]):
+def _strategy(operation, known: dict[str, list[str]], body=None):
     modes = [operation.as_strategy(generation_mode=m) for m in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE)]
     names = {p.name for p in operation.path_parameters}
     fixed = {k: v for k, v in known.items() if k in names}
     if fixed:  # real names too, so the fuzzer gets past 404 to the route's work
         for values in zip(*fixed.values(), strict=False):
-            modes.append(operation.as_strategy(path_parameters=dict(zip(fixed, values, strict=True))))
+            params = dict(zip(fixed, values, strict=True))
+            modes.append(operation.as_strategy(path_parameters=params))
+            if body is not None:  # and bodies that pass validation, to reach the work itself
+                modes.append(body.flatmap(lambda b, p=params: operation.as_strategy(path_parameters=p, body=b)))
     return st.one_of(modes)
 
 
@@ -55,8 +63,9 @@ def _example(case) -> str:
 
 
 def fuzz(app, *, headers: dict[str, str], max_examples: int, known: dict[str, list[str]] | None = None,
-         skip: frozenset[str] = frozenset()) -> Findings:
-    """Fuzz every operation of ``app`` (except ``skip``, as ``"GET /path"``) and return the findings."""
+         skip: frozenset[str] = frozenset(), bodies: dict | None = None) -> Findings:
+    """Fuzz every operation of ``app`` (except ``skip``, as ``"GET /path"``) and return the findings.
+    ``known``: real values of path parameters; ``bodies``: ``"POST /path"`` -> a strategy of valid bodies."""
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     found = Findings()
     for result in schema.get_all_operations():
@@ -64,17 +73,17 @@ def fuzz(app, *, headers: dict[str, str], max_examples: int, known: dict[str, li
         label = f"{operation.method.upper()} {operation.path}"
         if label not in skip:
             t0 = time.perf_counter()
-            _fuzz_operation(operation, label, found, headers, max_examples, known or {})
+            _fuzz_operation(operation, label, found, headers, max_examples, known or {}, (bodies or {}).get(label))
             found.seconds[label] = time.perf_counter() - t0
     return found
 
 
 def _fuzz_operation(operation, label: str, found: Findings, headers: dict, max_examples: int,
-                    known: dict) -> None:
-    @hypothesis.settings(max_examples=max_examples, deadline=None, database=None, derandomize=True,
+                    known: dict, body) -> None:
+    @hypothesis.settings(max_examples=max_examples, deadline=None, database=None, derandomize=not EXPLORE,
                          phases=[hypothesis.Phase.explicit, hypothesis.Phase.generate],
                          suppress_health_check=list(hypothesis.HealthCheck))
-    @hypothesis.given(case=_strategy(operation, known))
+    @hypothesis.given(case=_strategy(operation, known, body))
     def run(case):
         found.calls += 1
         try:
@@ -83,6 +92,7 @@ def _fuzz_operation(operation, label: str, found: Findings, headers: dict, max_e
             found.add(label, f"500: {type(exc).__name__}: {str(exc)[:200]}", _example(case))
             return
         code = response.status_code
+        found.statuses[code] += 1
         if code >= 500 and code not in SERVER_ERRORS_ALLOWED:
             found.add(label, f"{code}: {response.text[:200]}", _example(case))
             return

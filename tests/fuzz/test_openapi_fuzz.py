@@ -8,6 +8,7 @@ so a run is reproducible and a finding stays found until it is fixed.
 from __future__ import annotations
 
 import contextlib
+import os
 import shutil
 import sys
 import tempfile
@@ -20,7 +21,8 @@ from tests.fuzz.harness import fuzz
 TOKEN = "fuzz-token"
 HEADERS = {"Authorization": f"Bearer {TOKEN}"}
 HOSTS = ["testserver"]  # the Host schemathesis' in-process client sends
-EXAMPLES = 25
+EXAMPLES = int(os.environ.get("LIGHTDOME_FUZZ_EXAMPLES", 25))  # per operation
+pytestmark = pytest.mark.fuzz
 
 
 @contextlib.contextmanager
@@ -39,7 +41,8 @@ def check(app, **kw) -> None:
         found = fuzz(app, headers=HEADERS, max_examples=kw.pop("max_examples", EXAMPLES), **kw)
     assert found.calls > 0
     slowest = sorted(found.seconds.items(), key=lambda kv: -kv[1])[:4]
-    print(f"{found.calls} calls; slowest: " + ", ".join(f"{op} {sec:.1f} s" for op, sec in slowest))
+    print(f"{found.calls} calls, answers {dict(sorted(found.statuses.items()))}; slowest: "
+          + ", ".join(f"{op} {sec:.1f} s" for op, sec in slowest))
     assert not found.failures, f"{len(found.failures)} findings in {found.calls} calls:\n{found.report()}"
 
 
@@ -63,13 +66,35 @@ def test_jobs_api(redis_url, key_prefix, tmp_path):
             r.delete(*keys)
 
 
+def render_requests():
+    """Valid render requests with extreme geometry: far, tiny or degenerate cameras and lamps, deformed."""
+    import hypothesis.strategies as st
+
+    coord = st.floats(-1e6, 1e6, allow_nan=False) | st.sampled_from([0.0, 1e-300, -1e-300, 1e6, 20.0])
+    vec = st.lists(coord, min_size=3, max_size=3)
+    light = st.fixed_dictionaries({"direction": vec, "intensity": st.floats(0, 1000),
+                                   "color": st.lists(st.floats(0, 1000), min_size=3, max_size=3)})
+    axis = vec.filter(lambda v: sum(x * x for x in v) > 1e-12)
+    deform = st.one_of(
+        st.fixed_dictionaries({"op": st.just("bend"), "angle_deg": st.floats(-360, 360), "axis": axis}),
+        st.fixed_dictionaries({"op": st.just("twist"), "angle_deg": st.floats(-1080, 1080), "axis": axis}),
+        st.fixed_dictionaries({"op": st.just("taper"), "factor": st.floats(1e-6, 10), "axis": axis}),
+        st.fixed_dictionaries({"op": st.just("scale"), "factor": st.floats(-1000, 1000)}))
+    camera = st.fixed_dictionaries({"position": vec, "look_at": vec, "up": vec,
+                                    "fov_deg": st.floats(1e-3, 178.9), "width": st.integers(8, 48),
+                                    "height": st.integers(8, 48)})
+    return st.fixed_dictionaries({"camera": camera, "lights": st.lists(light, min_size=1, max_size=2),
+                                  "deformation": st.lists(deform, max_size=2)})
+
+
 def test_render_service(tmp_path):
     from lightdome.render.service import RenderSettings, create_app
     from tests.render.synth import write_store
 
     write_store(tmp_path / "cyl.zarr")
     app = create_app(RenderSettings(stores_dir=str(tmp_path), token=TOKEN, allowed_hosts=HOSTS, max_queue=8))
-    check(app, known={"object_id": ["cyl"]})
+    check(app, known={"object_id": ["cyl"]},
+          bodies={"POST /v1/objects/{object_id}/renders": render_requests()})
 
 
 def test_sim_dome():
@@ -109,5 +134,3 @@ def test_rig_service():
     finally:
         shutil.rmtree(base, ignore_errors=True)
 
-
-pytestmark = pytest.mark.fuzz

@@ -31,6 +31,9 @@ def _nonzero(v: list[float]) -> list[float]:
 # deformation axes: any length (they are normalised) but bounded and not zero, so products stay finite
 Axis = Annotated[BoundedVec3, AfterValidator(_nonzero)]
 Factor = Annotated[float, Field(ge=-1000, le=1000)]
+# colours: no negative light, and small enough that intensity × colour stays a float32 image
+Colour = Annotated[list[Annotated[float, Field(ge=0, le=1000)]], Field(min_length=3, max_length=3)]
+Unit3 = Annotated[list[Annotated[float, Field(ge=0, le=1)]], Field(min_length=3, max_length=3)]
 
 
 class CameraSpec(BaseModel):
@@ -70,7 +73,7 @@ class LightSpec(BaseModel):
     position: BoundedVec3 | None = None
     direction: BoundedVec3 | None = None
     intensity: float = Field(1.0, ge=0, le=1000)
-    color: Vec3 = Field(default_factory=lambda: [1.0, 1.0, 1.0])
+    color: Colour = Field(default_factory=lambda: [1.0, 1.0, 1.0])
 
     @model_validator(mode="after")
     def _one_kind(self):
@@ -151,5 +154,5 @@ class RenderRequest(BaseModel):
     lights: list[LightSpec] = Field(..., min_length=1, max_length=16)
     falloff: Literal["inverse", "inverse_square", "none"] = "inverse"
     deformation: list[DeformOp] = Field(default_factory=list, max_length=32)
-    background: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0], description="RGB in [0, 1]")
+    background: Unit3 = Field(default_factory=lambda: [0.0, 0.0, 0.0], description="RGB in [0, 1]")
     options: RenderOptions = Field(default_factory=RenderOptions)
