@@ -1,6 +1,5 @@
 """Jobs on real Redis with real ``lightdome worker`` subprocesses: end to end, a worker's main process
-SIGKILLed mid-chord,
-bad input, and the job API."""
+SIGKILLed mid-chord, lease renewal, bad input, and the job API."""
 
 from __future__ import annotations
 
@@ -63,11 +62,11 @@ def test_worker_main_process_killed_mid_chord_job_finishes_and_equals_an_unkille
     assert board.get(killed)["blocks_done"] < board.get(killed)["n_blocks"]
     # its pool child must not go on beside the redelivered copy (Celery sets PDEATHSIG)
     wait_for(lambda: not _group_alive(w0.proc.pid), 30, what="the pool child to die with its parent")
-    # The survivors' visibility timeout (3 s) is shorter than each block of the plain job (4 s): their
+    # The survivors' visibility timeout (4 s) is shorter than each block of the plain job (5 s): their
     # renewed leases must keep those tasks from being redelivered while they run, and the dead worker's
-    # task still comes back (3 s after its last renewal).
-    workers(2, visibility_timeout=3)
-    plain = submit(app, board, _spec(synth_capture, tmp_path / "plain.zarr", fault_delay_s=4.0))
+    # task still comes back (4 s after its last renewal).
+    workers(2, visibility_timeout=4)
+    plain = submit(app, board, _spec(synth_capture, tmp_path / "plain.zarr", fault_delay_s=5.0))
     for job in (killed, plain):
         wait_for(lambda j=job: board.get(j)["state"] in ("succeeded", "failed"), 180, what=f"job {job}")
         assert board.get(job)["state"] == "succeeded", board.get(job)["error"]
