@@ -57,7 +57,7 @@ def s3(tmp_path_factory):
 def up(tmp_path_factory, private_redis, s3):
     data = tmp_path_factory.mktemp("lab")
     # A task whose acknowledgement was lost with the Redis connection is redelivered after the
-    # visibility timeout (600 s by default); the tasks are idempotent, so a short one is safe here.
+    # visibility timeout (30 s by default, renewed by the worker's lease while it lives); the tasks are idempotent, so a shorter one is safe here.
     env = {"LIGHTDOME_VISIBILITY_TIMEOUT": "15", **(s3 or {}).get("env", {})}
     stack = start_up(data, redis_url=private_redis.url, env=env)
     yield stack
