@@ -17,7 +17,7 @@ import yaml
 
 from lightdome.cli import app
 from lightdome.models.rig_config import RigConfig
-from lightdome.web.stack import StackOptions, build_stack
+from lightdome.stack.commands import StackOptions, build_stack
 from tests.conftest import REPO
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())

@@ -6,7 +6,7 @@ import io
 import sys
 import threading
 
-from lightdome.web.supervisor import ProcessSpec, Supervisor
+from lightdome.stack.supervisor import ProcessSpec, Supervisor
 from tests.conftest import wait_for
 from tests.system.conftest import pid_alive
 

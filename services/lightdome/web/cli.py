@@ -80,13 +80,12 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Start the whole lab on this machine: simulated dome (unless --config names a hardware rig),
         rig service, job API, worker(s), render service and the web dashboard. Ctrl-C stops them all."""
-        from lightdome.web.stack import StackOptions, build_stack
-        from lightdome.web.supervisor import Supervisor
+        from lightdome.stack.commands import StackOptions, build_stack
+        from lightdome.stack.supervisor import Supervisor
 
-        opts = StackOptions(data_dir=data_dir, host=host, web_port=port, rig_port=port + 1,
-                            jobs_port=port + 2, render_port=port + 3, dome_port=port + 4, scene=scene,
-                            rig_config=config, redis_url=redis_url, workers=workers,
-                            time_scale=time_scale, width=width, height=height, token=token, prefix=prefix)
+        opts = StackOptions.on_port(port, data_dir=data_dir, host=host, scene=scene, rig_config=config,
+                                    redis_url=redis_url, workers=workers, time_scale=time_scale, width=width,
+                                    height=height, token=token, prefix=prefix)
         specs = build_stack(opts)
         if only:
             wanted = {w.strip() for w in only.split(",") if w.strip()}
