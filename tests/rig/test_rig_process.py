@@ -12,16 +12,17 @@ import httpx
 import numpy as np
 import zarr
 
-from lightdome.rig.capture import free_port
 from lightdome.sim.servos.testing import spawn_emulator
+from lightdome.stack import commands
+from lightdome.stack.commands import free_port
 from tests.conftest import wait_for
 from tests.rig.conftest import AUTH, TOKEN, sim_config
 
 
 def _start_rig(cfg_path, data_dir, port, log):
     with open(log, "ab") as fh:
-        return subprocess.Popen([sys.executable, "-m", "lightdome", "rig", "--config", str(cfg_path),
-                                 "--port", str(port), "--data-dir", str(data_dir), "--token", TOKEN],
+        return subprocess.Popen(commands.argv(commands.rig(config=cfg_path, data_dir=data_dir, port=port,
+                                                           token=TOKEN)),
                                 stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT)
 
 

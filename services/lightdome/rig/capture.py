@@ -3,7 +3,9 @@
 Without ``--rig`` it starts, as subprocesses in a private temporary directory: the servo emulator on a pty,
 the simulated dome for the scene (unless ``--scene synthetic``), and a rig service configured for them;
 then it starts the session over HTTP, follows ``/v1/status`` long-polls with a progress bar, and stops
-everything again. The processes are the same ones a lab runs, so this is also the end-to-end check.
+everything again. The processes are the same ones a lab runs (their command lines come from
+:mod:`lightdome.stack.commands`, and :class:`lightdome.stack.supervisor.Supervisor` runs them, with a log per
+process), so this is also the end-to-end check.
 """
 
 from __future__ import annotations
@@ -13,9 +15,6 @@ import json
 import os
 import secrets
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -27,6 +26,8 @@ import httpx
 from lightdome.common.security import validate_name
 from lightdome.models.plan import load_plan
 from lightdome.models.rig_config import RigConfig
+from lightdome.stack import commands
+from lightdome.stack.supervisor import ProcessSpec, Supervisor
 
 SAMPLE_SIM_CONFIG = Path(__file__).parent / "configs" / "sim.yaml"
 
@@ -49,59 +50,67 @@ class CaptureOptions:
     startup_timeout_s: float = 60.0
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def session_name_for(out: Path) -> str:
     name = out.name[:-5] if out.name.endswith(".zarr") else out.name
     return validate_name(name, "session name (from --out)")
 
 
-class ProcessGroup:
-    """Subprocesses started for one capture; stopped (SIGTERM, then SIGKILL) in reverse order."""
+@contextlib.contextmanager
+def sim_stack(opts: CaptureOptions, data_dir: Path):
+    """Emulator + (dome) + rig service for ``opts``, from the command-line table and under the one
+    supervisor (a log per process in the work directory); yields (rig_url, token, supervisor)."""
+    work = Path(tempfile.mkdtemp(prefix="ldcap-", dir="/tmp"))  # short paths: unix sockets
+    token = secrets.token_urlsafe(16)
+    env = {"LIGHTDOME_TOKEN": token}  # the dome and the rig share this session's token
+    timeout = opts.startup_timeout_s
+    try:
+        with open(work / "supervisor.log", "w") as out, \
+                Supervisor(out=out, log_dir=work, label="capture", grace_s=15.0) as sup:
+            link = work / "dxl"
+            cfg = RigConfig.load(opts.config) if opts.config else RigConfig.load(SAMPLE_SIM_CONFIG)
+            data = cfg.model_dump(mode="json")
+            data["serial"]["port"] = str(link)
+            data["time_scale"] = opts.time_scale
+            cfg_path = work / "rig.json"
+            if opts.scene == "synthetic":
+                # no dome: the emulator alone, and the rig's built-in test-pattern camera
+                sup.launch(ProcessSpec("servos", commands.argv(commands.servos(
+                    link, ids=[ax.id for ax in cfg.axes.values()], baud=cfg.serial.baud,
+                    time_scale=opts.time_scale)), env, ready=link.is_symlink,
+                    ready_files=(f"{link}.ctl",), ready_timeout_s=timeout))
+                data["camera"].update(kind="synthetic", width=opts.width or cfg.camera.width,
+                                      height=opts.height or cfg.camera.height)
+                data["scanner"]["kind"] = "none"
+            else:
+                # the simulated dome runs the servo emulator on the link itself and renders at its positions;
+                # it picks a free port and writes its URL into the ready file
+                cfg_path.write_text(RigConfig.model_validate(data).model_dump_json(indent=2))
+                ready = work / "dome.json"
 
-    def __init__(self) -> None:
-        self.procs: list[tuple[str, subprocess.Popen]] = []
+                def dome_url() -> str:
+                    return json.loads(ready.read_text())["url"]
 
-    def start(self, name: str, argv: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
-        fh = open(log, "wb")  # noqa: SIM115 - closed with the process
-        p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env)
-        fh.close()
-        self.procs.append((name, p))
-        return p
+                sup.launch(ProcessSpec("dome", commands.argv(commands.dome(
+                    scene=opts.scene, config=cfg_path, link=link, port=0, ready_file=ready,
+                    time_scale=opts.time_scale, width=opts.width, height=opts.height,
+                    renderer=opts.renderer if opts.renderer != "raycast" else None)), env,
+                    ready=lambda: _healthy(dome_url()), ready_timeout_s=timeout))
+                data["camera"].update(kind="sim", url=dome_url())
+                data["scanner"].update(kind="sim", url=dome_url())
+            if opts.drop_rate:
+                from lightdome.sim.servos.control import EmulatorClient
 
-    def check(self) -> None:
-        for name, p in self.procs:
-            if p.poll() is not None:
-                raise RuntimeError(f"{name} exited with code {p.returncode}")
-
-    def stop(self) -> None:
-        for _name, p in reversed(self.procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for _name, p in reversed(self.procs):
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
-
-
-def _wait(cond, timeout: float, what: str, procs: ProcessGroup, logs: Path) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            procs.check()
-        except RuntimeError as exc:
-            raise RuntimeError(f"{exc} while waiting for {what}; logs in {logs}") from None
-        with contextlib.suppress(Exception):
-            if cond():
-                return
-        time.sleep(0.1)
-    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}; logs in {logs}")
+                with EmulatorClient(Path(f"{link}.ctl")) as emu:
+                    emu.set_faults(drop_rate=opts.drop_rate)
+            cfg_path.write_text(RigConfig.model_validate(data).model_dump_json(indent=2))
+            rig_port = commands.free_port()
+            rig_url = f"http://127.0.0.1:{rig_port}"
+            sup.launch(ProcessSpec("rig", commands.argv(commands.rig(config=cfg_path, data_dir=data_dir,
+                                                                     port=rig_port)), env,
+                                   health_url=f"{rig_url}/healthz", require_ok=True, ready_timeout_s=timeout))
+            yield rig_url, token, sup
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def _healthy(url: str) -> bool:
@@ -109,71 +118,10 @@ def _healthy(url: str) -> bool:
     return r.status_code == 200 and r.json().get("ok", True)
 
 
-def lightdome_argv(*args: str) -> list[str]:
-    return [sys.executable, "-m", "lightdome", *args]
-
-
-@contextlib.contextmanager
-def sim_stack(opts: CaptureOptions, data_dir: Path):
-    """Emulator + (dome) + rig service for ``opts``; yields (rig_url, token, workdir)."""
-    work = Path(tempfile.mkdtemp(prefix="ldcap-", dir="/tmp"))  # short paths: unix sockets
-    procs = ProcessGroup()
-    token = secrets.token_urlsafe(16)
-    env = dict(os.environ, LIGHTDOME_TOKEN=token)  # the dome and the rig share this session's token
-    try:
-        link = work / "dxl"
-        cfg = RigConfig.load(opts.config) if opts.config else RigConfig.load(SAMPLE_SIM_CONFIG)
-        data = cfg.model_dump(mode="json")
-        data["serial"]["port"] = str(link)
-        data["time_scale"] = opts.time_scale
-        cfg_path = work / "rig.json"
-        if opts.scene == "synthetic":
-            # no dome: the emulator alone, and the rig's built-in test-pattern camera
-            ids = ",".join(str(ax.id) for ax in cfg.axes.values())
-            procs.start("servo emulator", lightdome_argv(
-                "sim", "servos", "--link", str(link), "--ids", ids, "--baud", str(cfg.serial.baud),
-                "--time-scale", str(opts.time_scale)), work / "servos.log", env)
-            _wait(lambda: link.is_symlink() and Path(f"{link}.ctl").exists(), opts.startup_timeout_s,
-                  "the servo emulator", procs, work)
-            data["camera"].update(kind="synthetic", width=opts.width or cfg.camera.width,
-                                  height=opts.height or cfg.camera.height)
-            data["scanner"]["kind"] = "none"
-        else:
-            # the simulated dome runs the servo emulator on the link itself and renders at its positions
-            cfg_path.write_text(RigConfig.model_validate(data).model_dump_json(indent=2))
-            ready = work / "dome.json"
-            procs.start("simulated dome", lightdome_argv(
-                "sim", "dome", "--scene", opts.scene, "--config", str(cfg_path), "--link", str(link),
-                "--port", "0", "--ready-file", str(ready), "--time-scale", str(opts.time_scale),
-                *(["--width", str(opts.width)] if opts.width else []),
-                *(["--height", str(opts.height)] if opts.height else []),
-                *(["--renderer", opts.renderer] if opts.renderer != "raycast" else [])), work / "dome.log", env)
-            _wait(ready.exists, opts.startup_timeout_s, "the simulated dome", procs, work)
-            dome_url = json.loads(ready.read_text())["url"]
-            _wait(lambda: _healthy(dome_url), opts.startup_timeout_s, "the simulated dome", procs, work)
-            data["camera"].update(kind="sim", url=dome_url)
-            data["scanner"].update(kind="sim", url=dome_url)
-        if opts.drop_rate:
-            from lightdome.sim.servos.control import EmulatorClient
-
-            with EmulatorClient(Path(f"{link}.ctl")) as emu:
-                emu.set_faults(drop_rate=opts.drop_rate)
-        cfg_path.write_text(RigConfig.model_validate(data).model_dump_json(indent=2))
-        rig_port = free_port()
-        rig_url = f"http://127.0.0.1:{rig_port}"
-        procs.start("rig service", lightdome_argv(
-            "rig", "--config", str(cfg_path), "--port", str(rig_port), "--data-dir", str(data_dir)),
-            work / "rig.log", env)
-        _wait(lambda: _healthy(rig_url), opts.startup_timeout_s, "the rig service", procs, work)
-        yield rig_url, token, work
-    finally:
-        procs.stop()
-        shutil.rmtree(work, ignore_errors=True)
-
-
 def follow_session(client: httpx.Client, name: str, progress: bool = True, poll_wait_s: float = 5.0,
-                   unreachable_s: float = 120.0) -> dict:
-    """Follow a session through /v1/status long-polls until it finishes; returns its SessionInfo JSON."""
+                   unreachable_s: float = 120.0, check=None) -> dict:
+    """Follow a session through /v1/status long-polls until it finishes; returns its SessionInfo JSON.
+    ``check()``, called between polls, raises if a process the session needs has exited."""
     bar = None
     task = None
     if progress:
@@ -188,6 +136,8 @@ def follow_session(client: httpx.Client, name: str, progress: bool = True, poll_
     try:
         while True:
             time.sleep(0.2)  # a progress bar needs no more than 5 updates a second
+            if check is not None:
+                check()
             try:
                 r = client.get("/v1/status", params={"since": token, "wait": poll_wait_s},
                                timeout=poll_wait_s + 10)
@@ -232,7 +182,7 @@ def run_capture(opts: CaptureOptions) -> dict:
     else:
         out.parent.mkdir(parents=True, exist_ok=True)
         stack = sim_stack(opts, out.parent)
-    with stack as (url, token, _work):
+    with stack as (url, token, sup):
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         with httpx.Client(base_url=url, headers=headers, timeout=30.0) as client:
             exists = client.get(f"/v1/sessions/{name}")
@@ -244,4 +194,5 @@ def run_capture(opts: CaptureOptions) -> dict:
             if r.status_code >= 400:
                 raise RuntimeError(f"the rig refused the session ({r.status_code}): {r.json().get('detail')}")
             return follow_session(client, name, progress=opts.progress and sys.stderr.isatty() or
-                                  opts.progress and os.environ.get("LIGHTDOME_PROGRESS") == "1")
+                                  opts.progress and os.environ.get("LIGHTDOME_PROGRESS") == "1",
+                                  check=sup.check if sup else None)
