@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import sys
 
 import numpy as np
 import zarr
@@ -19,6 +18,7 @@ from lightdome.rig.capture import SAMPLE_SIM_CONFIG
 from lightdome.rig.controller import RigController
 from lightdome.sim.scenes import load_scene
 from lightdome.sim.truth import TruthRenderer
+from lightdome.stack import commands
 from tests.conftest import ready_process, wait_for
 from tests.rig.conftest import AUTH, TOKEN
 
@@ -31,10 +31,9 @@ def _dome(base, cfg: RigConfig):
     cfg_path = base / "rig.json"
     cfg_path.write_text(cfg.model_dump_json())
     env = {k: v for k, v in os.environ.items() if k != "LIGHTDOME_TOKEN"}  # world controls without a token
-    with ready_process([sys.executable, "-m", "lightdome", "sim", "dome", "--scene", "can",
-                        "--config", str(cfg_path), "--port", "0", "--ready-file", str(ready),
-                        "--time-scale", "0", "--width", str(W), "--height", str(H), "--seed", "3"],
-                       ready, env, "lightdome sim dome") as (_, info):
+    argv = commands.argv(commands.dome(scene="can", config=cfg_path, port=0, ready_file=ready, time_scale=0,
+                                       width=W, height=H, seed=3))
+    with ready_process(argv, ready, env, "lightdome sim dome") as (_, info):
         yield info["url"]
 
 

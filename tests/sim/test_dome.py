@@ -4,7 +4,6 @@ dynamixel-sdk over the emulator's pty, frames and scans through the hardware-pro
 from __future__ import annotations
 
 import os
-import sys
 
 import httpx
 import numpy as np
@@ -24,6 +23,7 @@ from lightdome.hardware.sim_devices import SimDomeCamera, SimDomeScanner, SimDom
 from lightdome.models.rig_config import AxisConfig, RigConfig
 from lightdome.sim.scenes import load_scene
 from lightdome.sim.truth import TruthRenderer
+from lightdome.stack import commands
 from tests.conftest import ready_process, wait_for
 
 ADDR_TORQUE_ENABLE, ADDR_GOAL_POSITION, ADDR_PRESENT_POSITION = 64, 116, 132
@@ -42,11 +42,9 @@ def dome(tmp_path):
     config = tmp_path / "rig.yaml"
     config.write_text(yaml.safe_dump(RIG.model_dump(mode="json")))
     env = dict(os.environ, LIGHTDOME_TOKEN=TOKEN)
-    with ready_process([sys.executable, "-m", "lightdome", "sim", "dome", "--scene", "can",
-                        "--config", str(config), "--link", str(link), "--port", "0",
-                        "--ready-file", str(ready), "--time-scale", "0", "--width", str(W),
-                        "--height", str(H)],
-                       ready, env, "lightdome sim dome") as (proc, info):
+    argv = commands.argv(commands.dome(scene="can", config=config, link=link, port=0, ready_file=ready,
+                                       time_scale=0, width=W, height=H))
+    with ready_process(argv, ready, env, "lightdome sim dome") as (proc, info):
         yield info, link
     assert proc.returncode == 0, f"the dome exited with {proc.returncode} on SIGTERM"
     assert not link.is_symlink(), "the dome left its pty link behind"

@@ -6,7 +6,6 @@ import os
 import re
 import signal
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +13,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from lightdome.stack import commands
+from lightdome.stack.commands import StackOptions
 from tests.conftest import REPO, wait_for
 from tests.web.conftest import free_port
 
@@ -96,15 +97,13 @@ def start_up(data: Path, *, redis_url: str | None, env: dict | None = None, time
         port = free_port()
     log = data / "up.log"
     data.mkdir(parents=True, exist_ok=True)
-    argv = [sys.executable, "-m", "lightdome", "up", "--data-dir", str(data), "--port", str(port),
-            "--scene", "can", "--width", "64", "--height", "48", "--time-scale", str(time_scale)]
-    if redis_url:
-        argv += ["--redis-url", redis_url, "--prefix", f"ldsys{port}"]
+    argv = commands.argv(commands.up(data_dir=data, port=port, scene="can", width=64, height=48,
+                                     time_scale=time_scale, redis_url=redis_url,
+                                     prefix=f"ldsys{port}" if redis_url else None))
     fh = open(log, "wb")
     proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True,
                             env={**os.environ, "LIGHTDOME_TOKEN": TOKEN, **(env or {})})
-    up = Up(proc, log, data, f"http://127.0.0.1:{port}",
-            ports={"web": port, "rig": port + 1, "jobs": port + 2, "render": port + 3, "dome": port + 4})
+    up = Up(proc, log, data, f"http://127.0.0.1:{port}", ports=StackOptions.ports(port))
 
     def ready():
         if proc.poll() is not None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -12,6 +11,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from lightdome.stack import commands
 from tests.conftest import REPO, stop_process, wait_for
 
 TOKEN = "test-token-7"
@@ -19,9 +19,7 @@ STANDINS = Path(__file__).with_name("standins.py")
 
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return commands.free_port()
 
 
 def start(argv: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
@@ -52,11 +50,8 @@ class Stack:
 
 def start_gateway(port: int, log: Path, *, rig: str | None, jobs: str | None, render: str | None,
                   objects_dir: Path, mode: str = "sim", token: str = TOKEN) -> subprocess.Popen:
-    argv = [sys.executable, "-m", "lightdome", "web", "--port", str(port), "--mode", mode, "--scene", "can",
-            "--objects-dir", str(objects_dir)]
-    for name, url in (("rig", rig), ("jobs", jobs), ("render", render)):
-        if url:
-            argv += [f"--{name}-url", url]
+    argv = commands.argv(commands.web(port=port, rig_url=rig, jobs_url=jobs, render_url=render,
+                                      objects_dir=objects_dir, mode=mode, scene="can"))
     env = {"LIGHTDOME_TOKEN": token,
            "LIGHTDOME_TRUTH_COMMAND": f"{sys.executable} {STANDINS} truth"}
     return start(argv, log, env)

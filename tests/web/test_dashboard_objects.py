@@ -10,12 +10,12 @@ from __future__ import annotations
 import math
 import re
 import shutil
-import sys
 
 import httpx
 import pytest
 import zarr
 
+from lightdome.stack import commands
 from tests.conftest import stop_process, wait_for
 from tests.web.conftest import TOKEN, free_port, healthy, start, start_gateway
 
@@ -61,8 +61,7 @@ def real(tmp_path, cylinder):
         shutil.copytree(cylinder, objects / f"{name}.zarr")
     rport, wport = free_port(), free_port()
     render = f"http://127.0.0.1:{rport}"
-    procs = [start([sys.executable, "-m", "lightdome", "render", "--serve", "--stores", str(objects),
-                    "--port", str(rport)], tmp_path / "render.log",
+    procs = [start(commands.argv(commands.render(stores=objects, port=rport)), tmp_path / "render.log",
                    {"LIGHTDOME_TOKEN": TOKEN, "PYOPENGL_PLATFORM": "egl"})]
     procs.append(start_gateway(wport, tmp_path / "web.log", rig=None, jobs=None, render=render, objects_dir=objects))
     try:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import re
 import shutil
-import sys
 import tempfile
 from pathlib import Path
 
@@ -21,6 +20,7 @@ pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import expect, sync_playwright  # noqa: E402
 
 from lightdome.sim.servos.testing import spawn_emulator  # noqa: E402
+from lightdome.stack import commands  # noqa: E402
 from tests.conftest import wait_for  # noqa: E402
 from tests.rig.conftest import sim_config  # noqa: E402
 from tests.web.conftest import TOKEN, free_port, healthy, start, start_gateway, stop  # noqa: E402
@@ -48,8 +48,8 @@ def real_rig():
             cfg.write_text(sim_config(emu.link, TIME_SCALE).model_dump_json())
             rport, wport = free_port(), free_port()
             rig_url, web_url = f"http://127.0.0.1:{rport}", f"http://127.0.0.1:{wport}"
-            procs = [start([sys.executable, "-m", "lightdome", "rig", "--config", str(cfg), "--port", str(rport),
-                            "--data-dir", str(base / "captures"), "--token", TOKEN], base / "rig.log")]
+            procs = [start(commands.argv(commands.rig(config=cfg, data_dir=base / "captures", port=rport,
+                                                      token=TOKEN)), base / "rig.log")]
             procs.append(start_gateway(wport, base / "web.log", rig=rig_url, jobs=None, render=None,
                                        objects_dir=base / "objects"))
             try:

@@ -54,14 +54,16 @@ def servos(link: PathLike, *, ids: list[int], baud: int, time_scale: float) -> l
             "--baud", str(baud), "--time-scale", num(time_scale)]
 
 
-def dome(*, scene: str, config: PathLike, link: PathLike, port: int, host: str | None = None,
+def dome(*, scene: str, config: PathLike, port: int, link: PathLike | None = None, host: str | None = None,
          time_scale: float = 1.0, ready_file: PathLike | None = None, width: int | None = None,
-         height: int | None = None, renderer: str | None = None) -> list[str]:
-    """The simulated dome: renders the scene, and runs the servo emulator on ``link`` itself."""
-    return ["sim", "dome", "--scene", scene, "--config", os.fspath(config), "--link", os.fspath(link),
-            *_opt("--host", host), "--port", str(port),
+         height: int | None = None, renderer: str | None = None, seed: int | None = None) -> list[str]:
+    """The simulated dome: renders the scene, and runs the servo emulator on ``link`` itself (``port`` 0:
+    a free one, written with its URL into ``ready_file``)."""
+    return ["sim", "dome", "--scene", scene, "--config", os.fspath(config),
+            *_opt("--link", link and os.fspath(link)), *_opt("--host", host), "--port", str(port),
             *_opt("--ready-file", ready_file and os.fspath(ready_file)), "--time-scale", num(time_scale),
-            *_opt("--width", width), *_opt("--height", height), *_opt("--renderer", renderer)]
+            *_opt("--width", width), *_opt("--height", height), *_opt("--renderer", renderer),
+            *_opt("--seed", seed)]
 
 
 def rig(*, config: PathLike, data_dir: PathLike, port: int, host: str | None = None,
@@ -83,9 +85,9 @@ def worker(*, concurrency: int = 1, hostname: str | None = None) -> list[str]:
     return ["worker", "--concurrency", str(concurrency), *_opt("--hostname", hostname)]
 
 
-def render(*, stores: PathLike, host: str, port: int) -> list[str]:
+def render(*, stores: PathLike, port: int, host: str | None = None) -> list[str]:
     """The render service over the BTF stores."""
-    return ["render", "--serve", "--stores", os.fspath(stores), "--host", host, "--port", str(port)]
+    return ["render", "--serve", "--stores", os.fspath(stores), *_opt("--host", host), "--port", str(port)]
 
 
 def web(*, port: int, host: str | None = None, rig_url: str | None = None, jobs_url: str | None = None,
