@@ -7,7 +7,8 @@
 #   open http://127.0.0.1:8080/
 #
 # Only `web` publishes a port, on 127.0.0.1; the services talk on the compose network.
-# The commands are the same `lightdome ...` commands the tests run (tests/system/test_compose.py).
+# The commands are the ones the command-line table (services/lightdome/stack/commands.py) builds, which
+# `lightdome up`, `lightdome capture` and the tests run; tests/system/test_compose.py checks each one.
 
 x-lightdome: &lightdome
   image: lightdome:latest

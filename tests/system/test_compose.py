@@ -1,6 +1,7 @@
 """The lab install without a Docker engine: docker-compose.yml against the Compose Specification's JSON
-Schema (vendored in deploy/), its structure, and that the image runs the same commands as the tests
-(``lightdome up``'s process list, which tests/system/test_up.py runs)."""
+Schema (vendored in deploy/), its structure, and that the image runs the same commands as the tests:
+each compose command is the one the command-line table (lightdome.stack.commands) builds for the
+compose settings, so the file cannot drift from ``lightdome up`` (which tests/system/test_up.py runs)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import yaml
 
 from lightdome.cli import app
 from lightdome.models.rig_config import RigConfig
+from lightdome.stack import commands
 from lightdome.stack.commands import StackOptions, build_stack
 from tests.conftest import REPO
 
@@ -119,6 +121,54 @@ def test_compose_commands_are_the_commands_the_tests_run(tmp_path):
     assert compose_jobs["objects_dir"] == "/data/objects" and compose_jobs["captures_dir"] == "/data/captures"
     web = parse_cli([_expand(a) for a in COMPOSE["services"]["web"]["command"]])[1].params
     assert web["rig_url"] == "http://rig:8001" and web["objects_dir"] == Path("/data/objects")
+
+
+def _port(argv: list[str]) -> int:
+    return int(argv[argv.index("--port") + 1])
+
+
+def _health_port(service: dict) -> int:
+    m = re.search(r"http://127\.0\.0\.1:(\d+)/healthz", " ".join(service["healthcheck"]["test"]))
+    assert m, service["healthcheck"]
+    return int(m.group(1))
+
+
+def test_each_compose_command_is_the_one_the_table_builds(tmp_path):
+    """Rebuild every compose command from the table with the compose settings (paths in the container,
+    the services' names on the compose network, their ports): a renamed option, a dropped argument or a
+    port that one service changes and another still uses makes this fail."""
+    services = COMPOSE["services"]
+    scene = "${LIGHTDOME_SCENE:-can}"  # compose substitutes it; the table passes it through
+    up_port = _port(services["rig"]["command"])
+    sim = StackOptions.ports(up_port)  # `lightdome up --port P` in the sim rig container: rig P+1, dome P+4
+    port = {"rig": sim["rig"], "jobs": _port(services["jobs"]["command"]),
+            "render": _port(services["render"]["command"]), "web": _port(services["web"]["command"])}
+    expected = {
+        "rig": commands.up(only="dome,rig", data_dir="/data", host="0.0.0.0", port=up_port, scene=scene,
+                           time_scale=1),
+        "rig-hardware": commands.rig(config="/etc/lightdome/rig.yaml", data_dir="/data/captures",
+                                     host="0.0.0.0", port=port["rig"]),
+        "jobs": commands.jobs_api(host="0.0.0.0", port=port["jobs"], data_root="/data",
+                                  objects_dir="/data/objects", captures_dir="/data/captures"),
+        "worker": commands.worker(concurrency=1),
+        "render": commands.render(stores="/data/objects", host="0.0.0.0", port=port["render"]),
+        "web": commands.web(host="0.0.0.0", port=port["web"], rig_url=f"http://rig:{port['rig']}",
+                            jobs_url=f"http://jobs:{port['jobs']}", render_url=f"http://render:{port['render']}",
+                            captures_dir="/data/captures", objects_dir="/data/objects", scene=scene,
+                            dome_url=f"http://rig:{sim['dome']}"),
+    }
+    assert set(expected) == set(LIGHTDOME_SERVICES)
+    for name, argv in expected.items():
+        assert services[name]["command"] == argv, f"compose's {name} command is not the table's"
+    # every health check asks the port its service listens on (both rigs answer as `rig`)
+    for name in ("rig", "rig-hardware"):
+        assert _health_port(services[name]) == port["rig"], name
+    for name in ("jobs", "render", "web"):
+        assert _health_port(services[name]) == port[name], name
+    assert services["web"]["ports"] == [f"127.0.0.1:{port['web']}:{port['web']}"]
+    # the sim rig container runs processes of the table that `lightdome up` knows
+    only = set(services["rig"]["command"][services["rig"]["command"].index("--only") + 1].split(","))
+    assert only == {"dome", "rig"} and only <= {s.name for s in build_stack(StackOptions(data_dir=tmp_path))}
 
 
 def test_stack_uses_the_embedded_broker_without_redis_and_redis_with_it(tmp_path):
