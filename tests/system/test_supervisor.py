@@ -1,4 +1,4 @@
-"""The process supervisor of `lightdome up`, with small real child processes."""
+"""The one process supervisor (`lightdome up`, `lightdome capture`), with small real child processes."""
 
 from __future__ import annotations
 
@@ -6,7 +6,10 @@ import io
 import sys
 import threading
 
-from lightdome.stack.supervisor import ProcessSpec, Supervisor
+import pytest
+
+from lightdome.stack.commands import free_port
+from lightdome.stack.supervisor import ProcessExited, ProcessSpec, StartupError, Supervisor
 from tests.conftest import wait_for
 from tests.system.conftest import pid_alive
 
@@ -86,3 +89,55 @@ def test_a_child_that_ignores_sigterm_is_killed(tmp_path):
     assert result["code"] == 0
     assert not pid_alive(pid)
     assert "did not stop in 1 s; killing it" in out.getvalue()
+
+
+def test_one_by_one_with_log_files_ready_checks_and_a_clear_failure(tmp_path):
+    """The way `lightdome capture` uses it: launch() waits for each to be ready, each child logs to its
+    own file, and a child that dies (while starting, or later: check()) fails with the end of its log."""
+    out = io.StringIO()
+    flag = tmp_path / "ready-flag"
+    writes_flag = f"import pathlib, time; print('making the flag', flush=True); time.sleep(0.3); " \
+                  f"pathlib.Path({str(flag)!r}).touch()\nwhile True: time.sleep(0.1)"
+    with Supervisor(out=out, log_dir=tmp_path, label="capture", grace_s=5) as sup:
+        proc = sup.launch(ProcessSpec("flagger", [sys.executable, "-c", writes_flag], ready_files=(str(flag),),
+                                      ready=lambda: flag.stat().st_size == 0))
+        assert flag.exists() and proc.poll() is None
+        sup.launch(spec("worker", tmp_path))
+        sup.check()  # all alive
+        with pytest.raises(StartupError) as failed:
+            sup.launch(ProcessSpec("broken", [sys.executable, "-c",
+                                              "import sys; print('no such scene', flush=True); sys.exit(2)"],
+                                   health_url="http://127.0.0.1:9/healthz"))
+        assert "broken exited with status 2 while starting" in str(failed.value)
+        assert "no such scene" in str(failed.value) and str(tmp_path / "broken.log") in str(failed.value)
+        proc.kill()
+        proc.wait()
+        with pytest.raises(ProcessExited, match="flagger exited with status -9"):
+            sup.check()
+        pids = [p.pid for _, p in sup.procs]
+    assert not any(pid_alive(p) for p in pids)
+    assert (tmp_path / "flagger.log").read_text() == "making the flag\n"  # its own file, nothing relayed
+    assert "[flagger]" not in out.getvalue() and "[capture] flagger is ready" in out.getvalue()
+    assert (tmp_path / "stopped").read_text().split() == ["worker"]
+
+
+def test_health_that_says_not_ok_is_not_ready_when_required(tmp_path):
+    """A service that answers 200 with {"ok": false} (the rig before its bus is up) is ready for
+    `lightdome up` (which only needs it to answer), but not where require_ok says so (the capture)."""
+    port = free_port()
+    server = f"""
+import http.server, json
+class H(http.server.BaseHTTPRequestHandler):
+    def do_GET(self):
+        body = json.dumps({{"ok": False}}).encode()
+        self.send_response(200); self.send_header("Content-Length", str(len(body))); self.end_headers()
+        self.wfile.write(body)
+    def log_message(self, *a): pass
+http.server.HTTPServer(("127.0.0.1", {port}), H).serve_forever()
+"""
+    url = f"http://127.0.0.1:{port}/healthz"
+    with Supervisor(out=io.StringIO()) as sup:
+        sup.launch(ProcessSpec("lenient", [sys.executable, "-c", server], health_url=url))
+        strict = ProcessSpec("strict", ["true"], health_url=url, require_ok=True)
+        assert not sup.is_ready(strict)
+        assert sup.is_ready(ProcessSpec("lenient", ["true"], health_url=url))
