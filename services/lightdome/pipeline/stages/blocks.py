@@ -1,0 +1,234 @@
+"""Stage 5+6, one block of patches: extraction of the observed textures from the frames (visibility,
+shadows, radiometry), then the Phong fit, the residual's clamp and PCA. Blocks run concurrently and
+write only their own chunks."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from lightdome.core import btf as btfmath
+from lightdome.core.conventions import lamp_position, local_angles, normalize, object_rotation
+from lightdome.core.shading import falloff_weight
+from lightdome.pipeline.geometry import platform_triangles, raycast_scene
+from lightdome.stores.btf import EXCLUSION_KINDS, BTFStore
+from lightdome.stores.capture import CaptureStore
+
+from .common import (
+    Progress,
+    _frames,
+    _noop,
+    camera_of,
+    frame_gains,
+    lamp_falloff_of,
+    lamp_of,
+    open_capture,
+    open_out,
+    platform_of,
+)
+
+FIT_BATCH_ELEMENTS = 250_000  # observations (samples × texels × channels) fitted together
+
+
+def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples (N,3) of ``image`` (H,W,3) at pixel coordinates uv (N,2) (centres at integers).
+
+    Only the four neighbours of each sample are converted to float (not the whole frame)."""
+    H, W = image.shape[:2]
+    u = np.clip(uv[:, 0], 0, W - 1.000001)
+    v = np.clip(uv[:, 1], 0, H - 1.000001)
+    u0 = np.floor(u).astype(np.int64)
+    v0 = np.floor(v).astype(np.int64)
+    du = (u - u0)[:, None]
+    dv = (v - v0)[:, None]
+    flat = image.reshape(H * W, -1)
+    i00 = v0 * W + u0
+    return ((1 - du) * (1 - dv) * flat[i00] + du * (1 - dv) * flat[i00 + 1]
+            + (1 - du) * dv * flat[i00 + W] + du * dv * flat[i00 + W + 1])
+
+
+def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, params: dict):
+    """Observed textures Y (Pb,M,T,3), observed mask W (Pb,M,T), dirs (Pb,M,4), exclusion counts (Pb,6).
+
+    Clipped pixels (any channel ≥ ``params["saturation"]``) are observations at their clipped value unless
+    ``params["saturated"] == "exclude"``; the "saturated" count is of the excluded ones."""
+    import open3d as o3d
+
+    g = store.group
+    S = store.patch_size
+    T = S * S
+    pos = np.asarray(g["patches/texel_position"][start:stop], np.float64).reshape(-1, T, 3)
+    nrm = np.asarray(g["patches/texel_normal"][start:stop], np.float64).reshape(-1, T, 3)
+    has = np.asarray(g["patches/texel_face"][start:stop]).reshape(-1, T) >= 0
+    frame = np.asarray(g["patches/frame"][start:stop], np.float64)
+    centre = np.asarray(g["patches/centre"][start:stop], np.float64)
+    Pb = pos.shape[0]
+    cam = camera_of(cap)
+    lamp_d, _ = lamp_of(cap)
+    falloff = lamp_falloff_of(cap)
+    gains = frame_gains(cap)
+    poses = cap.measured_poses()
+    M = len(poses)
+    mesh_v = np.asarray(g["mesh/vertices"][...])
+    platform = platform_of(cap)
+    # the platform hides and shades parts of the object's base in every frame: without it those texels
+    # would be fitted to the disc's own colour (a can's base 2.5× too dark) instead of being holes to fill
+    occluders = [platform_triangles(platform, float(mesh_v[:, 1].min()))] if platform is not None else []
+    scene = raycast_scene(mesh_v, g["mesh/faces"][...], *occluders)
+    cos_graze = np.cos(np.deg2rad(params["grazing_deg"]))
+    Y = np.zeros((Pb, M, T, 3), np.float32)
+    W = np.zeros((Pb, M, T), bool)
+    # per-texel Phong factors max(n·l, 0), max(r·v, 0) with each texel's normal and directions
+    tnl = np.zeros((Pb, M, T), np.float32)
+    trv = np.zeros((Pb, M, T), np.float32)
+    tnv = np.zeros((Pb, M, T), np.float32)  # n·v, for the coupled diffuse model
+    # the half vector's n·h and components along each texel's tangent axes, for the anisotropic lobes
+    thz, tht, thb = (np.zeros((Pb, M, T), np.float32) for _ in range(3))
+    dirs = np.zeros((Pb, M, 4), np.float32)
+    excl = np.zeros((Pb, len(EXCLUSION_KINDS)), np.int64)
+    x = pos.reshape(-1, 3)
+    n = nrm.reshape(-1, 3)
+    hasf = has.reshape(-1)
+    t_ref = np.repeat(frame[:, 0], T, axis=0)  # the patch frame's t at each of its texels
+    spacing = max(float(np.median(np.linalg.norm(np.diff(pos, axis=1), axis=2))), 0.05)
+    eps = 0.02 * spacing  # shadow-ray start off the surface
+    occl_tol = 2.0 * spacing  # a camera ray may hit a neighbouring facet of a noisy scan this much earlier
+    for m, image in enumerate(_frames(cap)):
+        R = object_rotation(*poses[m, :3])
+        c_o = R.T @ cam.position
+        L_o = R.T @ lamp_position(poses[m, 3], lamp_d)
+        vdir = normalize(c_o - x)
+        ldir = normalize(L_o - x)
+        nv = np.sum(n * vdir, 1)
+        nl = np.sum(n * ldir, 1)
+        f_nl, f_rv = btfmath.phong_factors_from_cosines(nl, nv, np.sum(ldir * vdir, 1))  # docs/stores.md
+        tnl[:, m] = f_nl.reshape(Pb, T)
+        trv[:, m] = f_rv.reshape(Pb, T)
+        tnv[:, m] = nv.reshape(Pb, T)
+        for dst, term in zip((thz, tht, thb), btfmath.half_vector_terms(ldir, vdir, n, t_ref), strict=True):
+            dst[:, m] = term.reshape(Pb, T)
+        # local directions of the whole patch (at its centre)
+        tl, pl = local_angles(frame, normalize(L_o - centre))
+        tv, pv = local_angles(frame, normalize(c_o - centre))
+        dirs[:, m] = np.stack([tl, pl, tv, pv], -1)
+        uv, z = cam.project(x @ R.T)
+        outside = ~((uv[:, 0] >= 0) & (uv[:, 0] <= cam.width - 1) & (uv[:, 1] >= 0)
+                    & (uv[:, 1] <= cam.height - 1) & (z > 0))
+        back = nv <= 0
+        grazing = ~back & ((nv < cos_graze) | (nl < cos_graze))
+        # rays only for texels that could be seen at all (in view, facing the camera, not grazing)
+        cand = np.flatnonzero(hasf & ~outside & ~back & ~grazing)
+        occluded = np.zeros(len(x), bool)
+        shadowed = np.zeros(len(x), bool)
+        ok = np.zeros(len(x), bool)
+        col = np.zeros((len(x), 3))
+        if cand.size:
+            # visibility: a ray from the camera hits the texel first
+            dist = np.linalg.norm(x[cand] - c_o, axis=1)
+            rays = np.hstack([np.broadcast_to(c_o, (cand.size, 3)), -vdir[cand]]).astype(np.float32)
+            th = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+            occluded[cand] = th < dist - occl_tol
+            # cast shadow: a ray towards the lamp leaves the surface unobstructed
+            lit_c = cand[~occluded[cand]]
+            srays = np.hstack([x[lit_c] + n[lit_c] * eps, ldir[lit_c]]).astype(np.float32)
+            sh = scene.cast_rays(o3d.core.Tensor(srays))["t_hit"].numpy()
+            shadowed[lit_c] = np.isfinite(sh)
+            ok[lit_c[~shadowed[lit_c]]] = True
+            col[ok] = bilinear(image, uv[ok])
+        saturated = ok & (col.max(axis=1) >= params["saturation"])
+        # a clipped pixel is still the best value there is for the brightest part of a highlight: kept at
+        # its clipped value by default (+0.06 dB undeformed, +0.4 dB deformed on the can at 256², where
+        # dropping them left the model to guess the peaks from dimmer neighbours; docs/pipeline.md)
+        if params.get("saturated", "keep") == "exclude":
+            ok &= ~saturated
+        # radiometry (attrs["radiometry"]): unit irradiance at the texel and nominal exposure — divide out
+        # the capture lamp's falloff at the texel's distance to the lamp at this pose and the frame's gain
+        if ok.any():
+            d_l = np.linalg.norm(L_o - x[ok], axis=1)
+            col[ok] /= (falloff_weight(d_l, lamp_d, falloff) * gains[m])[:, None]
+        kinds = (outside, occluded, back, grazing, shadowed, saturated & ~ok)
+        # count each excluded texel once, under the first reason that applies
+        remaining = hasf.copy()
+        for k, mk in enumerate(kinds):
+            hit = remaining & mk
+            excl[:, k] += hit.reshape(Pb, T).sum(1)
+            remaining &= ~mk
+        Y[:, m] = col.reshape(Pb, T, 3)
+        W[:, m] = ok.reshape(Pb, T)
+    return Y, W, dirs, excl, has, (tnl, trv, tnv, thz, tht, thb)
+
+
+def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
+    """Extraction, Phong fit, clamp and PCA for patches [block·B, (block+1)·B): writes only that block."""
+    t0 = time.perf_counter()
+    params = spec["params"]
+    store = open_out(spec)
+    P, B = store.n_patches, store.block_size
+    start, stop = block * B, min((block + 1) * B, P)
+    if start >= P:  # fewer patches than requested: this block is empty
+        return {"block": block, "patches": 0}
+    if params.get("fault_delay_s"):
+        time.sleep(params["fault_delay_s"])
+    cap = open_capture(spec["capture"])
+    Y, W, dirs, excl, has, terms = extract_block(cap, store, start, stop, params)
+    texel_phong = store.attrs.get("phong_normals") == "texel"
+    Pb, M, T, C = Y.shape
+    S, K = store.patch_size, store.max_rank
+    n_has = np.maximum(has.sum(1), 1)
+    valid = W.sum(2) >= params["min_texel_fraction"] * n_has[:, None]
+    out = {
+        "phong/kd": np.zeros((Pb, S, S, C), np.float32), "phong/ks": np.zeros((Pb, S, S, C), np.float32),
+        "phong/p": np.zeros(Pb, np.float32), "phong/diffuse": np.zeros(Pb, np.uint8),
+        "phong/lobe": np.zeros(Pb, np.uint8),
+        "pca/basis": np.zeros((Pb, K, S, S, C), np.float16),
+        "pca/rank": np.zeros(Pb, np.int16), "pca/coeffs": np.zeros((Pb, M, K), np.float32),
+        "samples/dirs": dirs, "samples/valid": valid, "samples/filled": np.zeros((Pb, M), bool),
+        "samples/texels_seen": W.sum(2).astype(np.int16), "samples/excluded": excl.astype(np.int32),
+    }
+    if "samples/texel_observations" in store.group:
+        out["samples/texel_observations"] = (W & valid[..., None]).sum(1).reshape(Pb, S, S).astype(np.int16)
+    q = {name: np.zeros(Pb, np.float64) for name in
+         ("rank_no_clamp", "rank_pca_only", "rms_error", "rel_error", "phong_rms", "n_clamped",
+          "n_valid_samples")}
+    exps = params["exponents"]
+    q["n_valid_samples"][:] = valid.sum(1)
+    # the Phong fits run on sub-blocks of patches at once (fewer, larger numpy calls) with a float64
+    # working set that is the same for any number of images
+    sub = max(1, FIT_BATCH_ELEMENTS // max(M * T * C, 1))
+    for a in range(0, Pb, sub):
+        idx = np.arange(a, min(a + sub, Pb))
+        idx = idx[valid[idx].any(1)]
+        if idx.size == 0:
+            continue
+        pcs = btfmath.compress_block(Y[idx], W[idx], valid[idx], dirs[idx], clamp=params["clamp"],
+                                     tolerance=params["pca_tolerance"], max_rank=K, exponents=exps,
+                                     measure=params.get("pca_error", "energy"),
+                                     terms=tuple(t[idx] for t in terms) if texel_phong else None,
+                                     ks_per=params.get("ks_per", "texel"),
+                                     refit_outliers=params.get("refit_without_outliers", True),
+                                     diffuse=tuple(params.get("diffuse", ("lambert",))),
+                                     lobes=tuple(params.get("lobes", ("phong",))))
+        for i, pc in zip(idx, pcs, strict=True):
+            out["phong/kd"][i] = pc.kd.reshape(S, S, C)
+            out["phong/ks"][i] = pc.ks.reshape(S, S, C)
+            out["phong/p"][i] = pc.p
+            out["phong/diffuse"][i] = pc.diffuse
+            out["phong/lobe"][i] = pc.lobe
+            out["pca/rank"][i] = pc.rank
+            out["pca/basis"][i, :pc.rank] = pc.basis.reshape(pc.rank, S, S, C).astype(np.float16)
+            if pc.rank:
+                # coefficients against the float16 basis the store keeps, so readers reconstruct exactly this
+                b16 = out["pca/basis"][i, :pc.rank].astype(np.float64).reshape(pc.rank, -1)
+                target = pc.coeffs @ pc.basis.reshape(pc.rank, -1)
+                out["pca/coeffs"][i, :, :pc.rank] = target @ b16.T @ np.linalg.inv(b16 @ b16.T)
+            for name in ("rank_no_clamp", "rank_pca_only", "rms_error", "rel_error", "phong_rms", "n_clamped"):
+                q[name][i] = getattr(pc, name)
+    from lightdome.stores.btf import QUALITY_ARRAYS
+
+    for name, dtype in QUALITY_ARRAYS.items():
+        out[f"quality/{name}"] = q[name].astype(dtype)
+    store.write_block(start, stop, out)
+    store.group["blocks/done"][block] = True
+    progress("blocks", 1.0, f"block {block}: patches {start}-{stop - 1}")
+    return {"block": block, "patches": stop - start, "seconds": time.perf_counter() - t0}

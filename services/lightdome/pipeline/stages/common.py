@@ -1,0 +1,283 @@
+"""What every stage shares: the job's inputs (capture, scan) and their attributes, the BTF store being
+written (its partial path, install over ``out``), and the record of each stage's figures."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from lightdome.core.camera import PinholeCamera
+from lightdome.core.conventions import lamp_position, object_rotation
+from lightdome.stores.btf import BTFStore
+from lightdome.stores.capture import CaptureStore
+
+Progress = Callable[[str, float, str], None]
+
+
+class JobInputError(ValueError):
+    """Bad input: the job fails with this message (never retried)."""
+
+
+def _noop(stage: str, fraction: float, message: str = "") -> None:
+    pass
+
+
+def open_capture(url: str) -> CaptureStore:
+    try:
+        return CaptureStore.open(url, mode="r")
+    except (FileNotFoundError, ValueError) as exc:
+        raise JobInputError(f"capture {url!r} cannot be opened as a capture store: {exc}") from exc
+    except Exception as exc:  # zarr raises several kinds for a missing group
+        raise JobInputError(f"capture {url!r} cannot be opened: {type(exc).__name__}: {exc}") from exc
+
+
+def load_scan(path: str):
+    """The scan as an Open3D TriangleMesh, or JobInputError if it is missing, not a mesh, or empty."""
+    import open3d as o3d
+
+    p = Path(path)
+    if not p.is_file():
+        raise JobInputError(f"scan {path!r} does not exist")
+    mesh = o3d.io.read_triangle_mesh(str(p))
+    if len(mesh.triangles) == 0 or len(mesh.vertices) < 4:
+        raise JobInputError(f"scan {path!r} is not a triangle mesh or is empty "
+                            f"({len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles)")
+    v = np.asarray(mesh.vertices)
+    if not np.all(np.isfinite(v)):
+        raise JobInputError(f"scan {path!r} has non-finite vertices")
+    return mesh
+
+
+def camera_of(cap: CaptureStore) -> PinholeCamera:
+    return PinholeCamera.from_dict(cap.attrs["camera"])
+
+
+def lamp_of(cap: CaptureStore) -> tuple[float, float]:
+    lamp = cap.attrs.get("lamp") or {}
+    return float(lamp.get("distance_mm", 500.0)), float(lamp.get("intensity", 1.0))
+
+
+def lamp_falloff_of(cap: CaptureStore) -> str:
+    """How the capture lamp's irradiance falls with distance (``inverse_square`` unless stated)."""
+    f = (cap.attrs.get("lamp") or {}).get("falloff") or "inverse_square"
+    if f not in ("inverse_square", "inverse", "none"):
+        raise JobInputError(f"capture lamp falloff {f!r} is not one of inverse_square, inverse, none")
+    return f
+
+
+def platform_of(cap: CaptureStore):
+    """The capture's platform (``RigConfig.platform``), or None where the capture does not describe one."""
+    from pydantic import ValidationError
+
+    from lightdome.models.rig_config import PlatformConfig
+
+    p = cap.attrs.get("platform")
+    if p is None:
+        return None
+    try:
+        return PlatformConfig.model_validate(p)
+    except ValidationError as exc:
+        raise JobInputError(f"the capture's platform description is not valid: {exc.errors()[0]['msg']}") from exc
+
+
+def nominal_exposure_of(cap: CaptureStore) -> tuple[float, str]:
+    """The exposure (ms) the BTF is normalised to, and where it came from.
+
+    The camera's default exposure: the simulated scene's camera (whose images at that exposure the truth
+    renders), else the rig configuration's camera, else the median exposure of the frames.
+    """
+    a = cap.attrs
+    cam = (a.get("scene") or {}).get("camera") or {}
+    if cam.get("exposure_ms"):
+        return float(cam["exposure_ms"]), "scene camera exposure_ms"
+    rig_cam = (a.get("rig_config") or {}).get("camera") or {}
+    if rig_cam.get("exposure_ms"):
+        return float(rig_cam["exposure_ms"]), "rig_config camera exposure_ms"
+    exp = np.asarray(cap.read("exposure_ms"), np.float64)
+    exp = exp[np.isfinite(exp) & (exp > 0)]
+    return (float(np.median(exp)) if exp.size else 1.0), "median frame exposure_ms"
+
+
+def frame_gains(cap: CaptureStore) -> np.ndarray:
+    """(N,) exposure of each frame relative to the nominal exposure (1 where a frame has none recorded)."""
+    nominal, _ = nominal_exposure_of(cap)
+    exp = np.asarray(cap.read("exposure_ms"), np.float64)
+    return np.where(np.isfinite(exp) & (exp > 0), exp / nominal, 1.0)
+
+
+def radiometry_attrs(cap: CaptureStore) -> dict:
+    """The store's radiometric convention (docs/stores.md, attrs ``radiometry``)."""
+    d, intensity = lamp_of(cap)
+    nominal, source = nominal_exposure_of(cap)
+    return {
+        "convention": "unit_irradiance",
+        "units": "8-bit image units of the capture camera at the nominal exposure",
+        "nominal_exposure_ms": nominal, "nominal_exposure_source": source,
+        "lamp_distance_mm": d, "lamp_intensity": intensity, "capture_falloff": lamp_falloff_of(cap),
+        "meaning": "each sample divided by the capture lamp's falloff weight w(d) at its texel (w = 1 at the "
+                   "lamp distance D; (D/d)^2 for inverse_square) and by its frame's exposure / nominal "
+                   "exposure: values are what the capture lamp (its intensity and colour) would give at "
+                   "distance D from the texel, imaged at the nominal exposure. Renderers multiply by the "
+                   "request's falloff weight and intensity.",
+    }
+
+
+def sample_geometry(cap: CaptureStore) -> tuple[np.ndarray, np.ndarray]:
+    """Camera and lamp positions (M, 3) in the object frame at every frame's measured pose."""
+    cam = camera_of(cap)
+    lamp_d, _ = lamp_of(cap)
+    poses = cap.measured_poses()
+    cams = np.zeros((len(poses), 3))
+    lamps = np.zeros((len(poses), 3))
+    for m, pose in enumerate(poses):
+        R = object_rotation(*pose[:3])
+        cams[m] = R.T @ cam.position
+        lamps[m] = R.T @ lamp_position(pose[3], lamp_d)
+    return cams, lamps
+
+
+def _frames(cap: CaptureStore, batch: int = 12):
+    """The capture's images in order, read a few at a time (zarr decodes a batch's chunks concurrently)."""
+    for a in range(0, cap.n_frames, batch):
+        yield from cap.read("images", slice(a, min(a + batch, cap.n_frames)))
+
+
+def record(store: BTFStore, stage: str, t0: float, figures: dict) -> dict:
+    figures = dict(figures)
+    figures["seconds"] = round(time.perf_counter() - t0, 4)
+    figures["finished_at"] = time.time()
+    prev = dict((store.attrs.get("stages") or {}).get(stage) or {})
+    prev.update(figures)
+    store.merge_attr("stages", {stage: prev})
+    return figures
+
+
+def partial_path(out: str, job_id: str) -> str:
+    """Where job ``job_id`` writes the store it will install at ``out``: beside it, named so that no
+    reader takes it for an object (``<out>.partial-<job>``; the render service lists ``*.zarr`` only).
+    Object-storage URLs are written in place (no atomic rename there)."""
+    if "://" in out:
+        return out
+    return f"{out.rstrip('/')}.partial-{job_id}"
+
+
+def with_work_path(spec: dict, job_id: str) -> dict:
+    """The spec every task of job ``job_id`` gets: the request plus ``job`` and ``work`` (the partial store)."""
+    return {**spec, "job": job_id, "work": partial_path(spec["out"], job_id)}
+
+
+def work_path(spec: dict) -> str:
+    """The store the stages write: the job's partial store (``spec["work"]``), else ``out`` itself
+    (``run_inline`` without a job id, tests)."""
+    return spec.get("work") or spec["out"]
+
+
+def open_out(spec: dict) -> BTFStore:
+    return BTFStore.open(work_path(spec), mode="r+")
+
+
+def is_capture_store(path: str | Path) -> bool:
+    """Whether ``path`` is (or lies inside) a zarr group with capture attributes."""
+    p = Path(path).resolve()
+    for q in (p, *p.parents):
+        meta = q / "zarr.json"
+        if meta.is_file():
+            try:
+                attrs = json.loads(meta.read_text()).get("attributes") or {}
+            except (OSError, ValueError, AttributeError):
+                continue
+            if "lightdome_capture_version" in attrs:
+                return True
+    return False
+
+
+def mark_work(spec: dict, status: str, reason: str | None = None) -> None:
+    """Best effort: set ``status`` (failed / cancelled) and ``reason`` on the job's own partial store, so
+    nobody takes it for a store being written. Never touches an installed store."""
+    work = work_path(spec)
+    if work == spec["out"] and "://" not in work:
+        return
+    try:
+        if "://" not in work and not (Path(work) / "zarr.json").is_file():
+            return
+        BTFStore.open(work, mode="r+").update_attrs(status=status, reason=reason)
+    except Exception:  # a store that cannot even be opened stays as it is; the job board has the error
+        pass
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); False where unsupported."""
+    import ctypes
+    import os
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    rc = fn(at_fdcwd, os.fsencode(str(a)), at_fdcwd, os.fsencode(str(b)), rename_exchange)
+    return rc == 0
+
+
+def install(spec: dict) -> str:
+    """Put the finished partial store in place at ``out``: a plain rename where nothing is there; over an
+    existing store only with ``replace`` (an atomic exchange, then the old store is removed, so ``out``
+    always holds a complete store). Returns ``out``."""
+    import os
+    import shutil
+
+    work, out = work_path(spec), spec["out"]
+    if work == out:
+        return out
+    w, o = Path(work), Path(out)
+    if not o.exists() and not o.is_symlink():
+        os.rename(w, o)
+        return out
+    if not spec.get("replace"):
+        raise JobInputError(f"out {out!r} exists (written since the job was submitted) and the job was not "
+                            "submitted with replace: true; the new store is left at " + repr(work))
+    if is_capture_store(o) or not (o / "zarr.json").is_file():
+        raise JobInputError(f"out {out!r} is not a BTF store; it is never replaced")
+    if _exchange(w, o):
+        shutil.rmtree(w)  # now the old store
+        return out
+    old = Path(f"{out.rstrip('/')}.old-{spec.get('job', 'inline')}")
+    os.rename(o, old)
+    try:
+        os.rename(w, o)
+    except OSError:
+        os.rename(old, o)
+        raise
+    shutil.rmtree(old)
+    return out
+
+
+def _installed_by(spec: dict) -> dict | None:
+    """The report of ``out`` when this job already installed it there (else None)."""
+    work, out = work_path(spec), spec["out"]
+    if work == out or not spec.get("job") or Path(work).exists() or not (Path(out) / "zarr.json").is_file():
+        return None
+    try:
+        st = BTFStore.open(out)
+    except Exception:
+        return None
+    if st.attrs.get("status") == "success" and st.provenance.get("job") == spec["job"]:
+        return st.quality
+    return None
+
+
+def mark_started(spec: dict, stage: str) -> None:
+    """Remember when a stage began (used to time the chord, which has no single task)."""
+    store = open_out(spec)
+    store.merge_attr("stages", {stage: {**(store.attrs.get("stages", {}).get(stage) or {}),
+                                        "started_at": time.time()}})
+
+
+def n_blocks_of(params: dict) -> int:
+    return math.ceil(params["n_patches"] / params["block_size"])

@@ -1,0 +1,100 @@
+"""Stage 8, finalise: the quality report, provenance and consolidated metadata, then the partial store
+installed at ``out``."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from lightdome.core import btf as btfmath
+from lightdome.stores.btf import EXCLUSION_KINDS, BTFStore
+
+from .common import Progress, _installed_by, _noop, install, open_out, record
+
+
+def quality_report(store: BTFStore) -> dict:
+    """The quality figures of a finished store (also ``lightdome report``)."""
+    g = store.group
+    st = store.attrs.get("stages") or {}
+    rank = np.asarray(g["pca/rank"][...]).astype(float)
+    nvs = np.asarray(g["quality/n_valid_samples"][...])
+    used = nvs > 0
+    rnc = np.asarray(g["quality/rank_no_clamp"][...]).astype(float)
+    rpo = np.asarray(g["quality/rank_pca_only"][...]).astype(float)
+
+    def mean(a):
+        return float(a[used].mean()) if used.any() else 0.0
+
+    seen = int(np.asarray(g["samples/texels_seen"][...]).astype(np.int64).sum())
+    raw_bytes = seen * 3  # 8-bit RGB of every observed texel
+    data_bytes = 0
+    import os
+
+    for name in ("phong", "pca", "samples/dirs", "patches/frame"):
+        root = os.path.join(store.url, name)
+        for dirpath, _, files in os.walk(root):
+            data_bytes += sum(os.path.getsize(os.path.join(dirpath, f)) for f in files)
+    excl = np.asarray(g["samples/excluded"][...]).sum(0)
+    al = st.get("align", {})
+    alignment = {k: al[k] for k in ("rotation_error_deg", "translation_error_mm", "axis_error_deg",
+                                    "surface_rms_mm", "surface_rms_floor_mm", "rotation_error_raw_deg",
+                                    "translation_error_raw_mm", "mean_point_error_mm", "symmetry_rms_mm",
+                                    "symmetry_used", "continuous_symmetries", "true_surface",
+                                    "reprojection_iou", "icp_fitness", "icp_rmse_mm") if k in al}
+    timings = {k: v.get("seconds") for k, v in st.items() if isinstance(v, dict) and "seconds" in v}
+    if "patches" in st and "fill" in st and "started_at" in st.get("fill", {}):
+        timings["blocks"] = round(st["fill"]["started_at"] - st["patches"]["finished_at"], 4)
+    rms = np.asarray(g["quality/rms_error"][...])
+    # the store's reconstruction of the captured samples over the object's texels, as PSNR (the samples
+    # are 8-bit units at unit irradiance): an in-sample figure, weighted by each patch's valid samples
+    w = nvs[used].astype(np.float64)
+    mse = float(np.sum(w * rms[used].astype(np.float64) ** 2) / w.sum()) if used.any() and w.sum() > 0 else None
+    fit_psnr = (float("inf") if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)) if mse is not None else None
+    return {
+        "images_per_patch": {"fit": 2.0, "pca": mean(rank), "total": 2.0 + mean(rank),
+                             "no_clamp": 2.0 + mean(rnc), "pca_only": mean(rpo)},
+        "compression_ratio": float(raw_bytes / data_bytes) if data_bytes else None,
+        "raw_observed_bytes": raw_bytes, "store_data_bytes": data_bytes,
+        "rms_error": float(rms[used].mean()) if used.any() else None,
+        "fit_psnr_object_db": fit_psnr,
+        "phong_rms": mean(np.asarray(g["quality/phong_rms"][...])),
+        "rel_error": mean(np.asarray(g["quality/rel_error"][...])),
+        "patches_with_data": int(used.sum()), "n_patches": store.n_patches,
+        "excluded_texel_samples": {k: int(v) for k, v in zip(EXCLUSION_KINDS, excl, strict=True)},
+        # patches (with data) per diffuse model the fit chose
+        "diffuse_models": {name: int(np.sum(used & (store.diffuse_models() == i)))
+                           for i, name in enumerate(btfmath.DIFFUSE_MODELS)},
+        "lobes": {name: int(np.sum(used & (store.lobes() == i))) for i, name in enumerate(btfmath.LOBES)},
+        "alignment": alignment,
+        "silhouette_iou": st.get("silhouettes", {}).get("silhouette_iou"),
+        "hull_iou": al.get("hull_iou"),
+        "fill": {k: st.get("fill", {}).get(k) for k in ("filled_samples", "unfilled_invalid_samples",
+                                                         "valid_fraction", "filled_texels", "filled_patches",
+                                                         "unseen_fraction")},
+        "timings_s": timings,
+    }
+
+
+def finalise(spec: dict, progress: Progress = _noop, extra_provenance: dict | None = None) -> dict:
+    import warnings
+
+    t0 = time.perf_counter()
+    done = _installed_by(spec)
+    if done is not None:  # a redelivered finalise: this job's store is already in place
+        return done
+    store = open_out(spec)
+    rep = quality_report(store)
+    rep["timings_s"]["total"] = round(sum(v for k, v in rep["timings_s"].items() if v and k != "total"), 4)
+    store.update_attrs(quality=rep, status="success", provenance={
+        "capture": spec["capture"], "capture_session": store.attrs.get("capture_session"),
+        "scan": spec["scan"], "parameters": spec["params"], "versions": store.attrs.get("versions"),
+        "timings_s": rep["timings_s"], **(extra_provenance or {})})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # zarr warns that consolidated metadata is not in the v3 spec yet
+        store.consolidate()
+    record(store, "finalise", t0, {})
+    install(spec)
+    progress("finalise", 1.0, "done")
+    return rep
