@@ -23,7 +23,9 @@ from .carve import carve
 from .common import (
     JobInputError,
     Progress,
+    StageContext,
     _noop,
+    as_params,
     camera_of,
     frame_gains,
     install,
@@ -62,7 +64,8 @@ from .silhouettes import (
 from .truth import alignment_errors, scan_truth, true_masks_for, true_surface
 
 __all__ = [
-    "EXCLUSION_KINDS", "FIT_BATCH_ELEMENTS", "PHONG_NORMALS", "SEQUENTIAL", "JobInputError", "Progress", "_plate",
+    "EXCLUSION_KINDS", "FIT_BATCH_ELEMENTS", "PHONG_NORMALS", "SEQUENTIAL", "JobInputError", "Progress", "StageContext", "_plate",
+    "as_params",
     "align", "alignment_errors", "backdrop_of", "backdrop_of_noise", "bilinear", "camera_of", "carve",
     "difference_sigma", "extract_block", "fill", "fill_unseen_texels", "finalise", "frame_gains", "install",
     "iou", "is_capture_store", "lamp_falloff_of", "lamp_of", "load_scan", "make_patches", "mark_started",
@@ -80,18 +83,18 @@ def run_inline(spec: dict, progress: Progress = _noop) -> dict:
     """The whole job in this process (``lightdome process --eager`` and tests)."""
     from lightdome.pipeline import sizing
 
-    spec = sizing.resolve(spec)
+    ctx = StageContext.of(sizing.resolve(spec))
     try:
         for fn in SEQUENTIAL.values():
-            fn(spec, progress)
-        store = open_out(spec)
+            fn(ctx, progress)
+        store = open_out(ctx)
         nb = int(store.attrs["n_blocks"])
         for b in range(nb):
-            run_block(spec, b, progress)
-        mark_started(spec, "fill")
-        fill(spec, progress)
-        return finalise(spec, progress)
+            run_block(ctx, b, progress)
+        mark_started(ctx, "fill")
+        fill(ctx, progress)
+        return finalise(ctx, progress)
     except BaseException as exc:  # the partial store says it will never be finished; out is untouched
-        mark_work(spec, "cancelled" if isinstance(exc, KeyboardInterrupt) else "failed",
+        mark_work(ctx, "cancelled" if isinstance(exc, KeyboardInterrupt) else "failed",
                   f"{type(exc).__name__}: {exc}")
         raise

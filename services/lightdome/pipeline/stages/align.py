@@ -17,7 +17,17 @@ from lightdome.pipeline.geometry import (
     transform,
 )
 
-from .common import JobInputError, Progress, _noop, camera_of, load_scan, open_capture, open_out, record
+from .common import (
+    JobInputError,
+    Progress,
+    StageContext,
+    _noop,
+    camera_of,
+    load_scan,
+    open_capture,
+    open_out,
+    record,
+)
 from .silhouettes import _plate_platform
 from .truth import alignment_errors, scan_truth, true_surface
 
@@ -46,15 +56,16 @@ def refine_on_silhouettes(T: np.ndarray, score, centre: np.ndarray, voxel: float
     return Tr, score(Tr)
 
 
-def align(spec: dict, progress: Progress = _noop) -> dict:
+def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     """Align the scan to the visual hull, then refine on the silhouettes; write the aligned mesh."""
+    ctx = StageContext.of(spec)
     t0 = time.perf_counter()
-    params = spec["params"]
-    cap = open_capture(spec["capture"])
-    store = open_out(spec)
+    params = ctx.params
+    cap = open_capture(ctx.capture)
+    store = open_out(ctx)
     cam = camera_of(cap)
     poses = cap.measured_poses()
-    scan = load_scan(spec["scan"])
+    scan = load_scan(ctx.scan)
     sv = np.asarray(scan.vertices, dtype=np.float64)
     sf = np.asarray(scan.triangles, dtype=np.int32)
     hv = np.asarray(store.group["hull/vertices"][...], np.float64)
@@ -73,7 +84,7 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
         object's bottom."""
         sub = np.linspace(0, len(poses) - 1, min(n_frames, len(poses))).round().astype(int)
         target = masks[sub][:, ::step, ::step]
-        reliable = np.stack([~_plate_platform(cap, poses[i, 3], params["silhouette_threshold"], cam)[::step, ::step]
+        reliable = np.stack([~_plate_platform(cap, poses[i, 3], params.silhouette_threshold, cam)[::step, ::step]
                              for i in sub])
         rays = (origin, np.ascontiguousarray(dirs[::step, ::step]))
 
@@ -86,7 +97,7 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
     score = silhouette_score(8, step)
 
     progress("align", 0.1, "global registration")
-    candidates = register_scan(scan, hv, hf, voxel, params["seed"], score=score)
+    candidates = register_scan(scan, hv, hf, voxel, params.seed, score=score)
 
     # the silhouettes choose among the ICP results: the best few distinct ones are refined on the
     # silhouettes (ICP against a visual hull is biased), and the best refined one wins (ties: earlier)
@@ -101,20 +112,20 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
     for cand in scored:
         if all(rotation_angle(cand[2][:3, :3] @ d[2][:3, :3].T) > 5.0 for d in distinct):
             distinct.append(cand)
-        if len(distinct) == (COARSE_CANDIDATES if params["refine_silhouettes"] else 1):
+        if len(distinct) == (COARSE_CANDIDATES if params.refine_silhouettes else 1):
             break
     iou0 = distinct[0][0]
     progress("align", 0.5, f"{len(candidates)} ICP candidates, best silhouette IoU {iou0:.3f}")
     best = None
     for cand_iou, _k, Tc, fit_, rmse_ in distinct:
         Tr, iou_r = (refine_on_silhouettes(Tc, score, transform(Tc, sv).mean(0), voxel, COARSE_REFINE_FEV)
-                     if params["refine_silhouettes"] else (Tc, cand_iou))
+                     if params.refine_silhouettes else (Tc, cand_iou))
         if iou_r < cand_iou:
             Tr, iou_r = Tc, cand_iou
         if best is None or iou_r > best[0] + 1e-9:
             best = (iou_r, Tr, fit_, rmse_)
     refined_iou, T, fitness, rmse = best
-    if params["refine_silhouettes"] and FINE_REFINE_FEV:
+    if params.refine_silhouettes and FINE_REFINE_FEV:
         # a last, finer pass on the winner at twice the resolution, smaller steps (the coarse score at
         # ~160 px wide moves the mesh in steps of a third of a millimetre at best)
         fine_score = silhouette_score(FINE_REFINE_FRAMES, max(1, step // 2))
@@ -130,7 +141,7 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
                "silhouette_score_before_refine": iou0, "silhouette_score": refined_iou,
                "candidates": len(candidates)}
     T = np.round(T, 9)  # guard against last-bit differences between machines
-    truth = scan_truth(spec["scan"])
+    truth = scan_truth(ctx.scan)
     verts = transform(T, sv)
     if truth is not None:
         true_v, true_f, source = true_surface(cap, truth["T"], sv, sf)
@@ -151,9 +162,9 @@ def align(spec: dict, progress: Progress = _noop) -> dict:
     store.write_array("mesh/vertices", verts.astype(np.float32))
     store.write_array("mesh/faces", sf)
     store.write_array("align/transform", T)  # rounded above
-    if reproj_iou < params["min_alignment_iou"]:
+    if reproj_iou < params.min_alignment_iou:
         record(store, "align", t0, figures)
         raise JobInputError(f"the scan does not fit the capture: reprojection IoU {reproj_iou:.2f} < "
-                            f"{params['min_alignment_iou']} (a scan of another object or a capture of another scene?)")
+                            f"{params.min_alignment_iou} (a scan of another object or a capture of another scene?)")
     progress("align", 1.0, f"reprojection IoU {reproj_iou:.3f}")
     return record(store, "align", t0, figures)

@@ -11,14 +11,17 @@ import numpy as np
 from lightdome.core import btf as btfmath
 from lightdome.core.conventions import lamp_position, local_angles, normalize, object_rotation
 from lightdome.core.shading import falloff_weight
+from lightdome.models.jobs import PipelineParams
 from lightdome.pipeline.geometry import platform_triangles, raycast_scene
 from lightdome.stores.btf import EXCLUSION_KINDS, BTFStore
 from lightdome.stores.capture import CaptureStore
 
 from .common import (
     Progress,
+    StageContext,
     _frames,
     _noop,
+    as_params,
     camera_of,
     frame_gains,
     lamp_falloff_of,
@@ -48,13 +51,14 @@ def bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
             + (1 - du) * dv * flat[i00 + W] + du * dv * flat[i00 + W + 1])
 
 
-def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, params: dict):
+def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, params: PipelineParams | dict):
     """Observed textures Y (Pb,M,T,3), observed mask W (Pb,M,T), dirs (Pb,M,4), exclusion counts (Pb,6).
 
-    Clipped pixels (any channel ≥ ``params["saturation"]``) are observations at their clipped value unless
-    ``params["saturated"] == "exclude"``; the "saturated" count is of the excluded ones."""
+    Clipped pixels (any channel ≥ ``params.saturation``) are observations at their clipped value unless
+    ``params.saturated == "exclude"``; the "saturated" count is of the excluded ones."""
     import open3d as o3d
 
+    params = as_params(params)
     g = store.group
     S = store.patch_size
     T = S * S
@@ -76,7 +80,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     # would be fitted to the disc's own colour (a can's base 2.5× too dark) instead of being holes to fill
     occluders = [platform_triangles(platform, float(mesh_v[:, 1].min()))] if platform is not None else []
     scene = raycast_scene(mesh_v, g["mesh/faces"][...], *occluders)
-    cos_graze = np.cos(np.deg2rad(params["grazing_deg"]))
+    cos_graze = np.cos(np.deg2rad(params.grazing_deg))
     Y = np.zeros((Pb, M, T, 3), np.float32)
     W = np.zeros((Pb, M, T), bool)
     # per-texel Phong factors max(n·l, 0), max(r·v, 0) with each texel's normal and directions
@@ -136,11 +140,11 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
             shadowed[lit_c] = np.isfinite(sh)
             ok[lit_c[~shadowed[lit_c]]] = True
             col[ok] = bilinear(image, uv[ok])
-        saturated = ok & (col.max(axis=1) >= params["saturation"])
+        saturated = ok & (col.max(axis=1) >= params.saturation)
         # a clipped pixel is still the best value there is for the brightest part of a highlight: kept at
         # its clipped value by default (+0.06 dB undeformed, +0.4 dB deformed on the can at 256², where
         # dropping them left the model to guess the peaks from dimmer neighbours; docs/pipeline.md)
-        if params.get("saturated", "keep") == "exclude":
+        if params.saturated == "exclude":
             ok &= ~saturated
         # radiometry (attrs["radiometry"]): unit irradiance at the texel and nominal exposure — divide out
         # the capture lamp's falloff at the texel's distance to the lamp at this pose and the frame's gain
@@ -159,24 +163,25 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     return Y, W, dirs, excl, has, (tnl, trv, tnv, thz, tht, thb)
 
 
-def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
+def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop) -> dict:
     """Extraction, Phong fit, clamp and PCA for patches [block·B, (block+1)·B): writes only that block."""
+    ctx = StageContext.of(spec)
     t0 = time.perf_counter()
-    params = spec["params"]
-    store = open_out(spec)
+    params = ctx.params
+    store = open_out(ctx)
     P, B = store.n_patches, store.block_size
     start, stop = block * B, min((block + 1) * B, P)
     if start >= P:  # fewer patches than requested: this block is empty
         return {"block": block, "patches": 0}
-    if params.get("fault_delay_s"):
-        time.sleep(params["fault_delay_s"])
-    cap = open_capture(spec["capture"])
+    if params.fault_delay_s:
+        time.sleep(params.fault_delay_s)
+    cap = open_capture(ctx.capture)
     Y, W, dirs, excl, has, terms = extract_block(cap, store, start, stop, params)
     texel_phong = store.attrs.get("phong_normals") == "texel"
     Pb, M, T, C = Y.shape
     S, K = store.patch_size, store.max_rank
     n_has = np.maximum(has.sum(1), 1)
-    valid = W.sum(2) >= params["min_texel_fraction"] * n_has[:, None]
+    valid = W.sum(2) >= params.min_texel_fraction * n_has[:, None]
     out = {
         "phong/kd": np.zeros((Pb, S, S, C), np.float32), "phong/ks": np.zeros((Pb, S, S, C), np.float32),
         "phong/p": np.zeros(Pb, np.float32), "phong/diffuse": np.zeros(Pb, np.uint8),
@@ -191,7 +196,7 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
     q = {name: np.zeros(Pb, np.float64) for name in
          ("rank_no_clamp", "rank_pca_only", "rms_error", "rel_error", "phong_rms", "n_clamped",
           "n_valid_samples")}
-    exps = params["exponents"]
+    exps = params.exponents
     q["n_valid_samples"][:] = valid.sum(1)
     # the Phong fits run on sub-blocks of patches at once (fewer, larger numpy calls) with a float64
     # working set that is the same for any number of images
@@ -201,14 +206,14 @@ def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
         idx = idx[valid[idx].any(1)]
         if idx.size == 0:
             continue
-        pcs = btfmath.compress_block(Y[idx], W[idx], valid[idx], dirs[idx], clamp=params["clamp"],
-                                     tolerance=params["pca_tolerance"], max_rank=K, exponents=exps,
-                                     measure=params.get("pca_error", "energy"),
+        pcs = btfmath.compress_block(Y[idx], W[idx], valid[idx], dirs[idx], clamp=params.clamp,
+                                     tolerance=params.pca_tolerance, max_rank=K, exponents=exps,
+                                     measure=params.pca_error,
                                      terms=tuple(t[idx] for t in terms) if texel_phong else None,
-                                     ks_per=params.get("ks_per", "texel"),
-                                     refit_outliers=params.get("refit_without_outliers", True),
-                                     diffuse=tuple(params.get("diffuse", ("lambert",))),
-                                     lobes=tuple(params.get("lobes", ("phong",))))
+                                     ks_per=params.ks_per,
+                                     refit_outliers=params.refit_without_outliers,
+                                     diffuse=tuple(params.diffuse),
+                                     lobes=tuple(params.lobes))
         for i, pc in zip(idx, pcs, strict=True):
             out["phong/kd"][i] = pc.kd.reshape(S, S, C)
             out["phong/ks"][i] = pc.ks.reshape(S, S, C)

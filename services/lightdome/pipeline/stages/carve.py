@@ -9,17 +9,18 @@ import numpy as np
 
 from lightdome.pipeline.geometry import carve_volume, hull_masks, iou
 
-from .common import JobInputError, Progress, _noop, camera_of, open_capture, open_out, record
+from .common import JobInputError, Progress, StageContext, _noop, camera_of, open_capture, open_out, record
 from .truth import true_masks_for
 
 
-def carve(spec: dict, progress: Progress = _noop) -> dict:
+def carve(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     from skimage.measure import marching_cubes
 
+    ctx = StageContext.of(spec)
     t0 = time.perf_counter()
-    params = spec["params"]
-    cap = open_capture(spec["capture"])
-    store = open_out(spec)
+    params = ctx.params
+    cap = open_capture(ctx.capture)
+    store = open_out(ctx)
     cam = camera_of(cap)
     masks = np.asarray(store.group["silhouettes/masks"][...])
     # dilate by one pixel so discretisation never carves away true surface
@@ -29,8 +30,8 @@ def carve(spec: dict, progress: Progress = _noop) -> dict:
     masks = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in masks])
     dist = float(np.linalg.norm(cam.position))
     half = 0.5 * min(cam.height / cam.fy, cam.width / cam.fx) * dist  # what the camera sees at the origin
-    res = params["voxel_resolution"]
-    occ, g = carve_volume(masks, cap.measured_poses(), cam, res, half, params.get("carve_tolerance", 0))
+    res = params.voxel_resolution
+    occ, g = carve_volume(masks, cap.measured_poses(), cam, res, half, params.carve_tolerance)
     if occ.sum() < 8:
         raise JobInputError("voxel carving left an empty hull: the silhouettes do not agree with the poses")
     step = g[1] - g[0]
@@ -53,7 +54,7 @@ def carve(spec: dict, progress: Progress = _noop) -> dict:
     if "silhouette_iou_frames" in sil:
         frames = np.asarray(sil["silhouette_iou_frames"])
         truth = (np.asarray(store.group["truth/silhouette_masks"][...]) if "truth/silhouette_masks" in store.group
-                 else true_masks_for(spec["capture"], cap, frames))
+                 else true_masks_for(ctx.capture, cap, frames))
         if truth is not None:
             store.merge_attr("stages", {"silhouettes": {
                 **sil, "silhouette_iou_raw": sil["silhouette_iou"],

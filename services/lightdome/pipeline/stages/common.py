@@ -1,5 +1,6 @@
-"""What every stage shares: the job's inputs (capture, scan) and their attributes, the BTF store being
-written (its partial path, install over ``out``), and the record of each stage's figures."""
+"""What every stage shares: the typed context a stage runs in (:class:`StageContext`, built from the job
+request's dict at the stage's entry), the job's inputs (capture, scan) and their attributes, the BTF store
+being written (its partial path, install over ``out``), and the record of each stage's figures."""
 
 from __future__ import annotations
 
@@ -7,12 +8,15 @@ import json
 import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
 from lightdome.core.camera import PinholeCamera
 from lightdome.core.conventions import lamp_position, object_rotation
+from lightdome.models.jobs import JobRequest, PipelineParams
 from lightdome.stores.btf import BTFStore
 from lightdome.stores.capture import CaptureStore
 
@@ -25,6 +29,59 @@ class JobInputError(ValueError):
 
 def _noop(stage: str, fraction: float, message: str = "") -> None:
     pass
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """A stage's inputs, typed: the job request (its parameters with the defaults of ``models/jobs.py``,
+    the only ones), the job's id and the store the stages write (the job's partial store, else ``out``).
+
+    Celery messages stay JSON dicts (``JobRequest.model_dump()`` plus ``job`` and ``work``, see
+    :func:`with_work_path`); every stage builds its context from one with :meth:`of`."""
+
+    request: JobRequest
+    job: str | None = None
+    work: str | None = None
+    #: the parameters as the message carried them, for the store's provenance (validation would turn the
+    #: default exponents' ints into floats there; the stages read :attr:`params`)
+    submitted_params: dict | None = None
+
+    @classmethod
+    def of(cls, spec: dict | StageContext) -> StageContext:
+        if isinstance(spec, StageContext):
+            return spec
+        try:
+            request = JobRequest.model_validate({k: spec[k] for k in JobRequest.model_fields if k in spec})
+        except ValidationError as exc:
+            raise JobInputError(f"the job request is not valid: {exc.errors()[0]['msg']}") from exc
+        return cls(request, spec.get("job"), spec.get("work"), spec.get("params"))
+
+    @property
+    def params(self) -> PipelineParams:
+        return self.request.params
+
+    @property
+    def capture(self) -> str:
+        return self.request.capture
+
+    @property
+    def scan(self) -> str:
+        return self.request.scan
+
+    @property
+    def out(self) -> str:
+        return self.request.out
+
+    @property
+    def work_path(self) -> str:
+        """The store the stages write: the job's partial store (``work``), else ``out`` itself (``run_inline``
+        without a job id, tests)."""
+        return self.work or self.request.out
+
+
+def as_params(params: PipelineParams | dict) -> PipelineParams:
+    """``params`` as :class:`PipelineParams` (a dict, e.g. a store's ``provenance.parameters``, is validated)."""
+    return params if isinstance(params, PipelineParams) else PipelineParams.model_validate(params)
 
 
 def open_capture(url: str) -> CaptureStore:
@@ -171,13 +228,15 @@ def with_work_path(spec: dict, job_id: str) -> dict:
     return {**spec, "job": job_id, "work": partial_path(spec["out"], job_id)}
 
 
-def work_path(spec: dict) -> str:
+def work_path(spec: dict | StageContext) -> str:
     """The store the stages write: the job's partial store (``spec["work"]``), else ``out`` itself
     (``run_inline`` without a job id, tests)."""
+    if isinstance(spec, StageContext):
+        return spec.work_path
     return spec.get("work") or spec["out"]
 
 
-def open_out(spec: dict) -> BTFStore:
+def open_out(spec: dict | StageContext) -> BTFStore:
     return BTFStore.open(work_path(spec), mode="r+")
 
 
@@ -196,11 +255,11 @@ def is_capture_store(path: str | Path) -> bool:
     return False
 
 
-def mark_work(spec: dict, status: str, reason: str | None = None) -> None:
+def mark_work(spec: dict | StageContext, status: str, reason: str | None = None) -> None:
     """Best effort: set ``status`` (failed / cancelled) and ``reason`` on the job's own partial store, so
     nobody takes it for a store being written. Never touches an installed store."""
     work = work_path(spec)
-    if work == spec["out"] and "://" not in work:
+    if work == (spec.out if isinstance(spec, StageContext) else spec["out"]) and "://" not in work:
         return
     try:
         if "://" not in work and not (Path(work) / "zarr.json").is_file():
@@ -225,21 +284,22 @@ def _exchange(a: Path, b: Path) -> bool:
     return rc == 0
 
 
-def install(spec: dict) -> str:
+def install(spec: dict | StageContext) -> str:
     """Put the finished partial store in place at ``out``: a plain rename where nothing is there; over an
     existing store only with ``replace`` (an atomic exchange, then the old store is removed, so ``out``
     always holds a complete store). Returns ``out``."""
     import os
     import shutil
 
-    work, out = work_path(spec), spec["out"]
+    ctx = StageContext.of(spec)
+    work, out = ctx.work_path, ctx.out
     if work == out:
         return out
     w, o = Path(work), Path(out)
     if not o.exists() and not o.is_symlink():
         os.rename(w, o)
         return out
-    if not spec.get("replace"):
+    if not ctx.request.replace:
         raise JobInputError(f"out {out!r} exists (written since the job was submitted) and the job was not "
                             "submitted with replace: true; the new store is left at " + repr(work))
     if is_capture_store(o) or not (o / "zarr.json").is_file():
@@ -247,7 +307,7 @@ def install(spec: dict) -> str:
     if _exchange(w, o):
         shutil.rmtree(w)  # now the old store
         return out
-    old = Path(f"{out.rstrip('/')}.old-{spec.get('job', 'inline')}")
+    old = Path(f"{out.rstrip('/')}.old-{ctx.job or 'inline'}")
     os.rename(o, old)
     try:
         os.rename(w, o)
@@ -258,26 +318,29 @@ def install(spec: dict) -> str:
     return out
 
 
-def _installed_by(spec: dict) -> dict | None:
+def _installed_by(ctx: StageContext) -> dict | None:
     """The report of ``out`` when this job already installed it there (else None)."""
-    work, out = work_path(spec), spec["out"]
-    if work == out or not spec.get("job") or Path(work).exists() or not (Path(out) / "zarr.json").is_file():
+    work, out = ctx.work_path, ctx.out
+    if work == out or not ctx.job or Path(work).exists() or not (Path(out) / "zarr.json").is_file():
         return None
     try:
         st = BTFStore.open(out)
     except Exception:
         return None
-    if st.attrs.get("status") == "success" and st.provenance.get("job") == spec["job"]:
+    if st.attrs.get("status") == "success" and st.provenance.get("job") == ctx.job:
         return st.quality
     return None
 
 
-def mark_started(spec: dict, stage: str) -> None:
+def mark_started(spec: dict | StageContext, stage: str) -> None:
     """Remember when a stage began (used to time the chord, which has no single task)."""
     store = open_out(spec)
     store.merge_attr("stages", {stage: {**(store.attrs.get("stages", {}).get(stage) or {}),
                                         "started_at": time.time()}})
 
 
-def n_blocks_of(params: dict) -> int:
+def n_blocks_of(params: dict | PipelineParams) -> int:
+    """Block tasks of a job whose ``n_patches`` is resolved (:func:`lightdome.pipeline.sizing.resolve`)."""
+    if isinstance(params, PipelineParams):
+        return math.ceil(params.n_patches / params.block_size)
     return math.ceil(params["n_patches"] / params["block_size"])

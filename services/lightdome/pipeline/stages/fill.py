@@ -11,12 +11,13 @@ import numpy as np
 from lightdome.core import btf as btfmath
 from lightdome.stores.btf import BTFStore
 
-from .common import Progress, _noop, open_out, record
+from .common import Progress, StageContext, _noop, open_out, record
 
 
-def fill(spec: dict, progress: Progress = _noop) -> dict:
+def fill(spec: dict | StageContext, progress: Progress = _noop) -> dict:
+    ctx = StageContext.of(spec)
     t0 = time.perf_counter()
-    store = open_out(spec)
+    store = open_out(ctx)
     done = store.blocks_done()
     if not done.all():
         raise RuntimeError(f"blocks not finished: {np.flatnonzero(~done).tolist()}")
@@ -35,8 +36,8 @@ def fill(spec: dict, progress: Progress = _noop) -> dict:
     never = int((~valid & ~filled).sum())
     figures = {"filled_samples": int(filled.sum()), "unfilled_invalid_samples": never,
                "valid_fraction": float(valid.mean())}
-    if spec["params"].get("fill_unseen", True) and "samples/texel_observations" in g:
-        figures.update(fill_unseen_texels(store, spec["params"].get("fill_normal_deg", 30.0)))
+    if ctx.params.fill_unseen and "samples/texel_observations" in g:
+        figures.update(fill_unseen_texels(store, ctx.params.fill_normal_deg))
     progress("fill", 1.0, f"{int(filled.sum())} samples filled")
     return record(store, "fill", t0, figures)
 

@@ -11,7 +11,7 @@ import numpy as np
 from lightdome.core import btf as btfmath
 from lightdome.stores.btf import EXCLUSION_KINDS, BTFStore
 
-from .common import Progress, _installed_by, _noop, install, open_out, record
+from .common import Progress, StageContext, _installed_by, _noop, install, open_out, record
 
 
 def quality_report(store: BTFStore) -> dict:
@@ -77,24 +77,25 @@ def quality_report(store: BTFStore) -> dict:
     }
 
 
-def finalise(spec: dict, progress: Progress = _noop, extra_provenance: dict | None = None) -> dict:
+def finalise(spec: dict | StageContext, progress: Progress = _noop, extra_provenance: dict | None = None) -> dict:
     import warnings
 
+    ctx = StageContext.of(spec)
     t0 = time.perf_counter()
-    done = _installed_by(spec)
+    done = _installed_by(ctx)
     if done is not None:  # a redelivered finalise: this job's store is already in place
         return done
-    store = open_out(spec)
+    store = open_out(ctx)
     rep = quality_report(store)
     rep["timings_s"]["total"] = round(sum(v for k, v in rep["timings_s"].items() if v and k != "total"), 4)
     store.update_attrs(quality=rep, status="success", provenance={
-        "capture": spec["capture"], "capture_session": store.attrs.get("capture_session"),
-        "scan": spec["scan"], "parameters": spec["params"], "versions": store.attrs.get("versions"),
+        "capture": ctx.capture, "capture_session": store.attrs.get("capture_session"),
+        "scan": ctx.scan, "parameters": ctx.submitted_params or ctx.params.model_dump(), "versions": store.attrs.get("versions"),
         "timings_s": rep["timings_s"], **(extra_provenance or {})})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # zarr warns that consolidated metadata is not in the v3 spec yet
         store.consolidate()
     record(store, "finalise", t0, {})
-    install(spec)
+    install(ctx)
     progress("finalise", 1.0, "done")
     return rep

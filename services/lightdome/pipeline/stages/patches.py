@@ -11,7 +11,7 @@ from lightdome.core import patches as patchmath
 from lightdome.core.conventions import normalize
 from lightdome.pipeline.geometry import raycast_scene
 
-from .common import Progress, _noop, open_capture, open_out, record
+from .common import Progress, StageContext, _noop, open_capture, open_out, record
 
 
 def _transported_angles(fq: np.ndarray, fp: np.ndarray) -> np.ndarray:
@@ -28,18 +28,19 @@ def _transported_angles(fq: np.ndarray, fp: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(np.sum(tq * fp[:, 0], axis=1), -1, 1)))
 
 
-def make_patches(spec: dict, progress: Progress = _noop) -> dict:
+def make_patches(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     import open3d as o3d
 
+    ctx = StageContext.of(spec)
     t0 = time.perf_counter()
-    params = spec["params"]
-    cap = open_capture(spec["capture"])
-    store = open_out(spec)
+    params = ctx.params
+    cap = open_capture(ctx.capture)
+    store = open_out(ctx)
     v = np.asarray(store.group["mesh/vertices"][...], np.float64)
     f = np.asarray(store.group["mesh/faces"][...])
-    S = params["patch_size"]
-    n_req = params["n_patches"]
-    fp = patchmath.cluster_faces(v, f, n_req, seed=params["seed"])
+    S = params.patch_size
+    n_req = params.n_patches
+    fp = patchmath.cluster_faces(v, f, n_req, seed=params.seed)
     lay = patchmath.patch_layout(v, f, fp, S)
     P = int(fp.max()) + 1
     # texels: the closest surface point to each grid point of the tangent plane
@@ -51,16 +52,16 @@ def make_patches(spec: dict, progress: Progress = _noop) -> dict:
     pos = ans["points"].numpy().astype(np.float64)
     bary = np.stack([1 - uvs[:, 0] - uvs[:, 1], uvs[:, 0], uvs[:, 1]], -1)
     # smooth texel normals from area-weighted vertex normals, diffused past the scan's noise
-    vn = patchmath.smoothed_vertex_normals(v, f, params["normal_smoothing_mm"])
+    vn = patchmath.smoothed_vertex_normals(v, f, params.normal_smoothing_mm)
     tn = normalize(np.einsum("nk,nkj->nj", bary, vn[f[prim]]))
     owner = np.repeat(np.arange(P), S * S)
     inside = fp[prim] == owner
     # the grid point should be near the surface: texels far off (grid corners over a gap) are dropped
     far = np.linalg.norm(pos - grid, axis=1) > 0.5 * np.repeat(lay["side"], S * S)
     face_ids = np.where(far, -1, prim).astype(np.int32)
-    B = params["block_size"]
+    B = params.block_size
     M = cap.n_frames
-    K = min(params["max_rank"], M)
+    K = min(params.max_rank, M)
     store.init_arrays(n_patches=P, patch_size=S, n_samples=M, block_size=B, max_rank=K)
     g = store.group
     # valid samples that observed each texel (written by the blocks; 0: never seen, the fill stage's input)

@@ -13,13 +13,13 @@ from lightdome.stores.btf import BTFStore
 from .common import (
     JobInputError,
     Progress,
+    StageContext,
     _noop,
     load_scan,
     open_capture,
     radiometry_attrs,
     record,
     sample_geometry,
-    work_path,
 )
 from .truth import scan_truth
 
@@ -29,42 +29,43 @@ from .truth import scan_truth
 PHONG_NORMALS = "texel"
 
 
-def prepare(spec: dict, progress: Progress = _noop) -> dict:
+def prepare(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     """Validate the inputs (capture complete, scan a non-empty mesh, same scene) and create the store."""
+    ctx = StageContext.of(spec)
     t0 = time.perf_counter()
-    cap = open_capture(spec["capture"])
+    cap = open_capture(ctx.capture)
     a = cap.attrs
     for key in ("camera",):
         if key not in a:
-            raise JobInputError(f"capture {spec['capture']!r} has no {key!r} attribute")
+            raise JobInputError(f"capture {ctx.capture!r} has no {key!r} attribute")
     written = cap.written_mask()
     if not written.all():
         missing = np.flatnonzero(~written)
-        raise JobInputError(f"capture {spec['capture']!r} has {len(missing)} missing frame(s) of "
+        raise JobInputError(f"capture {ctx.capture!r} has {len(missing)} missing frame(s) of "
                             f"{len(written)} (first: {missing[:5].tolist()}); finish or resume the capture")
     if not cap.backgrounds_written().any():
-        raise JobInputError(f"capture {spec['capture']!r} has no background plates")
+        raise JobInputError(f"capture {ctx.capture!r} has no background plates")
     if not np.all(np.isfinite(cap.measured_poses())):
-        raise JobInputError(f"capture {spec['capture']!r} has frames without measured poses")
-    mesh = load_scan(spec["scan"])
-    truth = scan_truth(spec["scan"])
+        raise JobInputError(f"capture {ctx.capture!r} has frames without measured poses")
+    mesh = load_scan(ctx.scan)
+    truth = scan_truth(ctx.scan)
     cap_scene = a.get("scene_name") or (a.get("scene") or {}).get("name")
     if truth and truth.get("scene_name") and cap_scene and truth["scene_name"] != cap_scene:
         raise JobInputError(f"the scan is of scene {truth['scene_name']!r} but the capture is of "
                             f"{cap_scene!r}")
-    params = spec["params"]
-    store = BTFStore.create(work_path(spec), attrs={
-        "camera": a["camera"], "lamp": a.get("lamp"), "capture": spec["capture"], "scan": spec["scan"],
+    params = ctx.params
+    store = BTFStore.create(ctx.work_path, attrs={
+        "camera": a["camera"], "lamp": a.get("lamp"), "capture": ctx.capture, "scan": ctx.scan,
         "capture_session": a.get("session"), "scene_name": cap_scene,
-        "clamp": params["clamp"], "pca_tolerance": params["pca_tolerance"],
-        "pca_error": params.get("pca_error", "energy"),
+        "clamp": params.clamp, "pca_tolerance": params.pca_tolerance,
+        "pca_error": params.pca_error,
         "euler_convention": a.get("euler_convention"), "lambda_convention": a.get("lambda_convention"),
         "radiometry": radiometry_attrs(cap),
         "phong_normals": PHONG_NORMALS,
         "diffuse_models": list(btfmath.DIFFUSE_MODELS),
         "diffuse_formula": btfmath.COUPLED_FORMULA,
         "lobes": list(btfmath.LOBES), "lobe_formula": btfmath.LOBE_FORMULA,
-        "out": spec["out"], "job": spec.get("job"),
+        "out": ctx.out, "job": ctx.job,
     })
     store.write_array("poses/measured", cap.measured_poses())
     # where the camera and the lamp were, in the object frame, for every sample: a reader of the store

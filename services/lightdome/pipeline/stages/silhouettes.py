@@ -12,7 +12,17 @@ from lightdome.core.camera import PinholeCamera
 from lightdome.pipeline.geometry import iou
 from lightdome.stores.capture import CaptureStore
 
-from .common import JobInputError, Progress, _frames, _noop, camera_of, open_capture, open_out, record
+from .common import (
+    JobInputError,
+    Progress,
+    StageContext,
+    _frames,
+    _noop,
+    camera_of,
+    open_capture,
+    open_out,
+    record,
+)
 from .truth import true_masks_for
 
 
@@ -226,31 +236,32 @@ def _plate_platform(cap: CaptureStore, lam: float, threshold: float, cam: Pinhol
     return cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
 
 
-def silhouettes(spec: dict, progress: Progress = _noop) -> dict:
+def silhouettes(spec: dict | StageContext, progress: Progress = _noop) -> dict:
+    ctx = StageContext.of(spec)
     t0 = time.perf_counter()
-    params = spec["params"]
-    cap = open_capture(spec["capture"])
-    store = open_out(spec)
+    params = ctx.params
+    cap = open_capture(ctx.capture)
+    store = open_out(ctx)
     poses = cap.measured_poses()
     N = cap.n_frames
     cam = camera_of(cap)
     masks = np.zeros((N, cam.height, cam.width), bool)
-    method = params.get("silhouette_method", "threshold")
+    method = params.silhouette_method
     figures: dict = {"method": method}
     if method == "noise":
         sigma = difference_sigma(cap)
         figures["noise_sigma"] = [round(float(x), 3) for x in sigma]
     for i, image in enumerate(_frames(cap)):
         if method == "noise":
-            low = params.get("silhouette_low_sigma", 4.0)
-            plate, backdrop = _plate(cap, poses[i, 3], params["silhouette_threshold"], sigma, low)
+            low = params.silhouette_low_sigma
+            plate, backdrop = _plate(cap, poses[i, 3], params.silhouette_threshold, sigma, low)
             masks[i] = silhouette_mask_noise(
                 image, plate, backdrop, sigma, low=low,
-                high=params.get("silhouette_high_sigma", 8.0), kernel_px=params["morphology_px"],
-                refine=params.get("silhouette_refine", "alpha"))
+                high=params.silhouette_high_sigma, kernel_px=params.morphology_px,
+                refine=params.silhouette_refine)
         else:
-            plate, backdrop = _plate(cap, poses[i, 3], params["silhouette_threshold"])
-            masks[i] = silhouette_mask(image, plate, params["silhouette_threshold"], params["morphology_px"],
+            plate, backdrop = _plate(cap, poses[i, 3], params.silhouette_threshold)
+            masks[i] = silhouette_mask(image, plate, params.silhouette_threshold, params.morphology_px,
                                        backdrop)
         if i % 8 == 7:
             progress("silhouettes", (i + 1) / N, f"frame {i + 1}/{N}")
@@ -260,8 +271,8 @@ def silhouettes(spec: dict, progress: Progress = _noop) -> dict:
         raise JobInputError("no silhouette found in any frame: the object is not in the images")
     figures.update({"empty_frames": empty, "mean_area_px": float(masks.reshape(N, -1).sum(1).mean())})
     # score against the truth on a few frames spread over the capture (rendering truth is not free)
-    frames = np.unique(np.linspace(0, N - 1, min(N, params.get("truth_frames", 6))).round().astype(int))
-    truth = true_masks_for(spec["capture"], cap, frames)
+    frames = np.unique(np.linspace(0, N - 1, min(N, params.truth_frames)).round().astype(int))
+    truth = true_masks_for(ctx.capture, cap, frames)
     if truth is not None and truth.shape[1:] == masks.shape[1:]:
         figures["silhouette_iou"] = float(np.mean([iou(masks[i], t) for i, t in zip(frames, truth, strict=True)]))
         figures["silhouette_iou_frames"] = frames.tolist()
