@@ -48,7 +48,7 @@ from .common import (
     work_path,
 )
 from .fill import fill, fill_unseen_texels
-from .finalise import finalise, quality_report
+from .finalise import DATA_ARRAYS, finalise, quality_report, stored_bytes
 from .patches import make_patches
 from .prepare import PHONG_NORMALS, prepare
 from .silhouettes import (
@@ -70,7 +70,8 @@ __all__ = [
     "difference_sigma", "extract_block", "fill", "fill_unseen_texels", "finalise", "frame_gains", "install",
     "iou", "is_capture_store", "lamp_falloff_of", "lamp_of", "load_scan", "make_patches", "mark_started",
     "mark_work", "n_blocks_of", "nominal_exposure_of", "open_capture", "open_out", "partial_path",
-    "platform_of", "plate_noise_sigma", "prepare", "quality_report", "radiometry_attrs", "record",
+    "platform_of", "plate_noise_sigma", "prepare", "quality_report", "radiometry_attrs", "record", "stored_bytes",
+    "DATA_ARRAYS",
     "refine_on_silhouettes", "run_block", "run_inline", "sample_geometry", "scan_truth", "silhouette_mask",
     "silhouette_mask_noise", "silhouettes", "true_masks_for", "true_surface", "with_work_path", "work_path",
 ]

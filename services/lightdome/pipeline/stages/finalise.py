@@ -13,6 +13,23 @@ from lightdome.stores.btf import EXCLUSION_KINDS, BTFStore
 
 from .common import Progress, StageContext, _installed_by, _noop, install, open_out, record
 
+#: the groups and arrays whose stored bytes the compression ratio counts: the BTF's own data
+DATA_ARRAYS = ("phong", "pca", "samples/dirs", "patches/frame")
+
+
+def stored_bytes(url: str, names: tuple[str, ...] = DATA_ARRAYS) -> int:
+    """Bytes stored below ``url/<name>`` for each of ``names`` (every file, metadata included; 0 for a name
+    that is not there), through fsspec: a local path or an object-storage URL such as ``s3://``."""
+    import fsspec
+
+    fs, root = fsspec.core.url_to_fs(url)
+    total = 0
+    for name in names:
+        path = f"{root.rstrip('/')}/{name}"
+        if fs.exists(path):
+            total += int(fs.du(path, total=True))
+    return total
+
 
 def quality_report(store: BTFStore) -> dict:
     """The quality figures of a finished store (also ``lightdome report``)."""
@@ -29,13 +46,7 @@ def quality_report(store: BTFStore) -> dict:
 
     seen = int(np.asarray(g["samples/texels_seen"][...]).astype(np.int64).sum())
     raw_bytes = seen * 3  # 8-bit RGB of every observed texel
-    data_bytes = 0
-    import os
-
-    for name in ("phong", "pca", "samples/dirs", "patches/frame"):
-        root = os.path.join(store.url, name)
-        for dirpath, _, files in os.walk(root):
-            data_bytes += sum(os.path.getsize(os.path.join(dirpath, f)) for f in files)
+    data_bytes = stored_bytes(store.url)
     excl = np.asarray(g["samples/excluded"][...]).sum(0)
     al = st.get("align", {})
     alignment = {k: al[k] for k in ("rotation_error_deg", "translation_error_mm", "axis_error_deg",
