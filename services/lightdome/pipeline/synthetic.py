@@ -83,9 +83,9 @@ def render_views(vertices, faces, camera: PinholeCamera, poses: np.ndarray, *, l
     """Images (N,H,W,3) uint8 and true masks (N,H,W) of the object under poses (N,4) α β γ λ (deg)."""
     import open3d as o3d
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    from lightdome.pipeline.geometry import raycast_scene
+
+    scene = raycast_scene(vertices, faces)
     origin, dirs = camera.pixel_rays()
     H, W = camera.height, camera.width
     rng = np.random.default_rng(seed)
