@@ -14,7 +14,15 @@ the geometry (carving, ray casting, registration) is :mod:`lightdome.pipeline.ge
 
 from __future__ import annotations
 
-from lightdome.pipeline.geometry import iou
+from lightdome.pipeline.geometry import (  # re-exported: the names stages.py had
+    carve_volume,
+    hull_masks,
+    icp_point_to_plane,
+    iou,
+    register_scan,
+    render_masks,
+    render_masks_moved,
+)
 from lightdome.stores.btf import EXCLUSION_KINDS
 
 from .align import align, refine_on_silhouettes
@@ -64,16 +72,16 @@ from .silhouettes import (
 from .truth import alignment_errors, scan_truth, true_masks_for, true_surface
 
 __all__ = [
-    "EXCLUSION_KINDS", "FIT_BATCH_ELEMENTS", "PHONG_NORMALS", "SEQUENTIAL", "JobInputError", "Progress", "StageContext", "_plate",
-    "as_params",
-    "align", "alignment_errors", "backdrop_of", "backdrop_of_noise", "bilinear", "camera_of", "carve",
-    "difference_sigma", "extract_block", "fill", "fill_unseen_texels", "finalise", "frame_gains", "install",
-    "iou", "is_capture_store", "lamp_falloff_of", "lamp_of", "load_scan", "make_patches", "mark_started",
-    "mark_work", "n_blocks_of", "nominal_exposure_of", "open_capture", "open_out", "partial_path",
-    "platform_of", "plate_noise_sigma", "prepare", "quality_report", "radiometry_attrs", "record", "stored_bytes",
-    "DATA_ARRAYS",
-    "refine_on_silhouettes", "run_block", "run_inline", "sample_geometry", "scan_truth", "silhouette_mask",
-    "silhouette_mask_noise", "silhouettes", "true_masks_for", "true_surface", "with_work_path", "work_path",
+    "align", "alignment_errors", "as_params", "backdrop_of", "backdrop_of_noise", "bilinear", "camera_of",
+    "carve", "carve_volume", "DATA_ARRAYS", "difference_sigma", "EXCLUSION_KINDS", "extract_block", "fill",
+    "fill_unseen_texels", "finalise", "FIT_BATCH_ELEMENTS", "frame_gains", "hull_masks", "icp_point_to_plane",
+    "install", "iou", "is_capture_store", "JobInputError", "lamp_falloff_of", "lamp_of", "load_scan",
+    "make_patches", "mark_started", "mark_work", "n_blocks_of", "nominal_exposure_of", "open_capture", "open_out",
+    "partial_path", "PHONG_NORMALS", "_plate", "plate_noise_sigma", "platform_of", "prepare", "Progress",
+    "quality_report", "radiometry_attrs", "record", "refine_on_silhouettes", "register_scan", "render_masks",
+    "render_masks_moved", "run_block", "run_inline", "sample_geometry", "scan_truth", "SEQUENTIAL",
+    "silhouette_mask", "silhouette_mask_noise", "silhouettes", "StageContext", "stored_bytes", "true_masks_for",
+    "true_surface", "with_work_path", "work_path",
 ]
 
 SEQUENTIAL = {"prepare": prepare, "silhouettes": silhouettes, "carve": carve, "align": align,
