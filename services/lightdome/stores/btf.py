@@ -39,6 +39,52 @@ QUALITY_ARRAYS = {
 EXCLUSION_KINDS = ("outside", "occluded", "backfacing", "grazing", "shadowed", "saturated")
 
 
+# what a renderer reads of a finished store (lightdome.render.btfdata), by kind, for :meth:`BTFStore.byte_counts`;
+# a quantised array's ``<name>_scale`` companion counts with it
+APPEARANCE_ARRAYS = ("phong/kd", "phong/ks", "phong/p", "phong/diffuse", "phong/lobe", "pca/mean", "pca/basis",
+                     "pca/rank", "pca/coeffs", "samples/dirs", "samples/valid")
+GEOMETRY_ARRAYS = ("mesh/vertices", "mesh/faces", "mesh/face_patch", "patches/texel_face", "patches/texel_bary",
+                   "patches/texel_position", "patches/texel_normal", "patches/texel_inside", "patches/frame",
+                   "patches/centre", "samples/camera_position", "samples/lamp_position")
+SCALE_SUFFIX = "_scale"
+
+# storage of the arrays a renderer reads (:meth:`BTFStore.pack`, docs/stores.md "Storage"): array → (dtype,
+# axes a quantisation scale is computed over (the scale is shared along them), None: a plain cast).
+# "q8": 8-bit with a scale per patch and eigen-texture (basis), per patch and rank (coefficients), per
+# patch and channel (kd, ks, mean); "q16": the same with 16 bits; "float16": a cast. Geometry is float16 in
+# every profile but "float32"; mesh vertices and sample directions stay float32 (they are small).
+_GEOMETRY16 = {n: ("float16", None) for n in ("patches/texel_bary", "patches/texel_position",
+                                               "patches/texel_normal")}
+STORAGE_PROFILES: dict[str, dict[str, tuple[str, tuple[int, ...] | None]]] = {
+    "float32": {n: ("float32", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis", "pca/coeffs")},
+    "float16": {**{n: ("float16", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis",
+                                                   "pca/coeffs")}, **_GEOMETRY16},
+    "q16": {"phong/kd": ("int16", (1, 2)), "phong/ks": ("int16", (1, 2)), "pca/mean": ("int16", (1, 2)),
+            "pca/basis": ("int16", (2, 3, 4)), "pca/coeffs": ("int16", (1,)), **_GEOMETRY16},
+    "q8": {"phong/kd": ("int8", (1, 2)), "phong/ks": ("int8", (1, 2)), "pca/mean": ("int8", (1, 2)),
+           "pca/basis": ("int8", (2, 3, 4)), "pca/coeffs": ("int8", (1,)), **_GEOMETRY16},
+}
+ZSTD_LEVEL = 9  # the Blosc/zstd level of packed arrays (byte shuffle)
+
+
+def packed_codec(level: int = ZSTD_LEVEL):
+    """Blosc (a core zarr v3 codec) with zstd and byte shuffle, as :meth:`BTFStore.pack` writes arrays."""
+    from zarr.codecs import BloscCodec
+
+    return BloscCodec(cname="zstd", clevel=level, shuffle="shuffle")
+
+
+def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(q, scale): signed integers of ``dtype`` with ``x ≈ q * scale`` (round to nearest), one scale (float32,
+    size 1 on ``axes``) per slice over ``axes``: max |x| / (2^(bits-1) - 1), 1 where a slice is all zero."""
+    top = np.iinfo(dtype).max
+    x = np.asarray(x, np.float64)
+    peak = np.max(np.abs(x), axis=axes, keepdims=True) if x.size else np.ones([1] * x.ndim)
+    scale = np.where(peak > 0, peak / top, 1.0).astype(np.float32)
+    q = np.clip(np.rint(x / scale), -top, top).astype(dtype)
+    return q, scale
+
+
 class NotABTFStore(ValueError):
     pass
 
@@ -142,8 +188,16 @@ class BTFStore:
         return dict(self.group.attrs)
 
     def _a(self, name: str, sel=Ellipsis) -> np.ndarray:
-        """``name[sel]``; :class:`DamagedStore` naming the array (and chunk) if it cannot be read."""
-        return damage.read(self.group, name, self.url or "BTF store", sel)
+        """``name[sel]``; :class:`DamagedStore` naming the array (and chunk) if it cannot be read. A quantised
+        array (one with a ``<name>_scale`` companion, :meth:`pack`) comes back as float32 values: ``sel`` is
+        then ``...``, an int or a slice along the first axis (P)."""
+        where = self.url or "BTF store"
+        data = damage.read(self.group, name, where, sel)
+        scale_name = name + SCALE_SUFFIX
+        if scale_name not in self.group:
+            return data
+        scale = damage.read(self.group, scale_name, where, sel)
+        return (data.astype(np.float32) * scale).astype(np.float32)
 
     def has(self, name: str) -> bool:
         return name in self.group
@@ -237,31 +291,31 @@ class BTFStore:
     def basis(self, p: int) -> np.ndarray:
         """(rank_p, S, S, 3) eigen-textures of patch p (float32)."""
         k = int(self.group["pca/rank"][p])
-        return np.asarray(self.group["pca/basis"][p, :k], dtype=np.float32)
+        return np.asarray(self._a("pca/basis", p)[:k], dtype=np.float32)
 
     def coeffs(self, p: int) -> np.ndarray:
-        """(M, rank_p) coefficients of patch p."""
+        """(M, rank_p) coefficients of patch p (float32)."""
         k = int(self.group["pca/rank"][p])
-        return np.asarray(self.group["pca/coeffs"][p, :, :k])
+        return np.asarray(self._a("pca/coeffs", p)[:, :k], dtype=np.float32)
 
     def reconstruct(self, p: int, m: int | np.ndarray) -> np.ndarray:
         """Texture (S,S,3) of patch p under sample m (or (len(m),S,S,3) for an index array), 8-bit units."""
         g = self.group
         k = int(g["pca/rank"][p])
-        kd = np.asarray(g["phong/kd"][p])
-        ks = np.asarray(g["phong/ks"][p])
+        kd = np.asarray(self._a("phong/kd", p), np.float32)
+        ks = np.asarray(self._a("phong/ks", p), np.float32)
         pe = float(g["phong/p"][p])
         diffuse = int(g["phong/diffuse"][p]) if "phong/diffuse" in g else 0
         lobe = int(g["phong/lobe"][p]) if "phong/lobe" in g else 0
-        mean = np.asarray(g["pca/mean"][p], dtype=np.float64)
-        basis = np.asarray(g["pca/basis"][p, :k], dtype=np.float64)
-        dirs = np.asarray(g["samples/dirs"][p, m])
-        coeffs = np.asarray(g["pca/coeffs"][p, m, :k])
+        mean = np.asarray(self._a("pca/mean", p), dtype=np.float64)
+        basis = np.asarray(self._a("pca/basis", p)[:k], dtype=np.float64)
+        dirs = np.asarray(self._a("samples/dirs", p)[m], np.float32)
+        coeffs = np.asarray(self._a("pca/coeffs", p)[m, :k], np.float32)
         terms = None
         if self.attrs.get("phong_normals") == "texel":
             # each texel's own normal and directions to the sample's camera and lamp (docs/stores.md)
-            pos = np.asarray(g["patches/texel_position"][p], np.float64)  # (S, S, 3)
-            nrm = np.asarray(g["patches/texel_normal"][p], np.float64)
+            pos = np.asarray(self._a("patches/texel_position", p), np.float64)  # (S, S, 3)
+            nrm = np.asarray(self._a("patches/texel_normal", p), np.float64)
             cam = np.atleast_2d(np.asarray(g["samples/camera_position"][m], np.float64))
             lamp = np.atleast_2d(np.asarray(g["samples/lamp_position"][m], np.float64))
             terms = texel_phong_factors(pos[None], nrm[None], cam[:, None, None], lamp[:, None, None])
@@ -288,5 +342,144 @@ class BTFStore:
                 total += os.path.getsize(os.path.join(dirpath, f))
         return total
 
+    # ---- bytes: what a renderer needs against what was captured ------------------------------------------
+    def _listing(self) -> dict[str, int]:
+        """key → bytes of every object of the store as stored (chunks after the codecs, zarr.json files),
+        through fsspec for a URL (s3://…, with the usual fsspec configuration) and for a local path."""
+        if self.url:
+            import fsspec
+
+            fs, root = fsspec.core.url_to_fs(self.url)
+            root = root.rstrip("/")
+            found = fs.find(root, detail=True)
+            return {k[len(root):].lstrip("/"): int(v.get("size") or 0) for k, v in found.items()
+                    if v.get("type", "file") == "file"}
+        from zarr.core.sync import sync
+
+        store = self.group.store
+
+        async def sizes():
+            return {k: await store.getsize(k) async for k in store.list()}
+
+        return sync(sizes())
+
+    def object_pixels(self) -> tuple[int, int, str]:
+        """(object pixels summed over the frames, frames, source): the pixels of the capture's images that
+        show the object, from the pipeline's silhouette masks (``silhouettes/masks``, one per captured frame),
+        read frame by frame. Without masks: the observed texels (``samples/texels_seen``) summed over
+        samples, a stand-in (texels are finer than pixels, so it overstates the pixels)."""
+        g = self.group
+        if "silhouettes/masks" in g:
+            arr = g["silhouettes/masks"]
+            n = sum(int(np.count_nonzero(arr[i])) for i in range(arr.shape[0]))
+            return n, int(arr.shape[0]), "silhouettes/masks"
+        seen = np.asarray(g["samples/texels_seen"][...]).astype(np.int64)
+        return int(seen.sum()), int(seen.shape[1]), "samples/texels_seen"
+
+    def byte_counts(self) -> dict:
+        """Honest bytes of the store (docs/stores.md, "Bytes"): every byte a renderer reads to render the
+        object, as stored (compressed chunks and metadata, listed through fsspec), split into
+        ``appearance`` (:data:`APPEARANCE_ARRAYS`), ``geometry`` (:data:`GEOMETRY_ARRAYS`) and ``metadata``
+        (the root ``zarr.json`` with its consolidated metadata and the ``zarr.json`` of those arrays and
+        their groups), their sum ``renderer``; ``other`` = everything else (intermediate results, quality
+        figures), ``total`` = the whole store; ``arrays`` = chunk bytes per array. Against the raw captured
+        pixels of the object: ``raw_object_bytes`` = object pixels over all frames × 3 (8-bit RGB,
+        :meth:`object_pixels`) and ``compression_ratio`` = raw_object_bytes / renderer."""
+        sizes = self._listing()
+        kind_of = {n: "appearance" for n in APPEARANCE_ARRAYS} | {n: "geometry" for n in GEOMETRY_ARRAYS}
+        for n, k in list(kind_of.items()):
+            kind_of[n + SCALE_SUFFIX] = k
+        groups = {n.rsplit("/", 1)[0] for n in kind_of}
+        out = {"appearance": 0, "geometry": 0, "metadata": 0, "other": 0}
+        arrays: dict[str, int] = {}
+        for key, size in sizes.items():
+            if key == "zarr.json" or key.endswith("/zarr.json"):
+                node = key[: -len("zarr.json")].rstrip("/")
+                out["metadata" if node == "" or node in kind_of or node in groups else "other"] += size
+                continue
+            name = key.split("/c/", 1)[0] if "/c/" in key else key.rsplit("/", 1)[0]
+            arrays[name] = arrays.get(name, 0) + size
+            out[kind_of.get(name, "other")] += size
+        renderer = out["appearance"] + out["geometry"] + out["metadata"]
+        pixels, frames, source = self.object_pixels()
+        raw = pixels * 3
+        return {**out, "renderer": renderer, "total": renderer + out["other"],
+                "arrays": dict(sorted(arrays.items(), key=lambda kv: -kv[1])),
+                "object_pixels": pixels, "frames": frames, "pixels_source": source,
+                "raw_object_bytes": raw, "compression_ratio": raw / renderer if renderer else None}
+
+    # ---- packing: quantised, compressed storage of what a renderer reads ---------------------------------
+    def pack(self, profile: str = "q8", level: int = ZSTD_LEVEL) -> dict:
+        """Rewrite the arrays a renderer reads (:data:`APPEARANCE_ARRAYS`, :data:`GEOMETRY_ARRAYS`) in place
+        with the dtypes of ``STORAGE_PROFILES[profile]`` and Blosc/zstd ``level`` with byte shuffle; names,
+        shapes and chunks stay. A quantised array ``a`` is stored as integers with a float32 companion
+        ``a_scale`` (size 1 on the axes it is shared along): value = a × a_scale. The coefficients are first
+        refitted (least squares, per patch) against the eigen-textures as stored, so that a reader's
+        ``coeffs @ basis`` is the nearest to the unpacked store's; then they are stored. Idempotent up to
+        rounding; ``attrs.storage`` records the profile. Returns that record. Needs a writable store."""
+        spec = STORAGE_PROFILES[profile]
+        g = self.group
+        names = [n for n in APPEARANCE_ARRAYS + GEOMETRY_ARRAYS if n in g]
+        data = {n: self._a(n) for n in names}
+        new: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+        for n in names:
+            dtype, axes = spec.get(n, (None, None))
+            x = data[n]
+            if dtype is None:  # not in the profile: as it is (float32 where it was quantised)
+                new[n] = (x, None)
+            elif axes is None:
+                new[n] = (x.astype(dtype), None)
+            else:
+                new[n] = quantise(x, dtype, axes)
+        if "pca/basis" in new and "pca/coeffs" in new and "pca/rank" in g:
+            q, sc = new["pca/basis"]
+            stored = q.astype(np.float32) * sc if sc is not None else q.astype(np.float32)
+            coeffs = self._refit(data["pca/coeffs"], data["pca/basis"], stored)
+            dtype, axes = spec.get("pca/coeffs", (None, None))
+            new["pca/coeffs"] = (quantise(coeffs, dtype, axes) if axes is not None
+                                 else (coeffs.astype(dtype or np.float32), None))
+        record = {}
+        for n in names:
+            q, sc = new[n]
+            old = g[n]
+            chunks, fill = tuple(old.chunks), old.fill_value
+            g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=fill,
+                           compressors=packed_codec(level), overwrite=True)
+            g[n][...] = q
+            sname = n + SCALE_SUFFIX
+            if sc is not None:
+                g.create_array(sname, shape=sc.shape, chunks=(chunks[0],) + sc.shape[1:], dtype="float32",
+                               fill_value=0, compressors=packed_codec(level), overwrite=True)
+                g[sname][...] = sc
+            elif sname in g:
+                del g[sname]
+            record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {})}
+        storage = {"profile": profile, "codec": f"blosc zstd {level} shuffle", "arrays": record}
+        g.attrs["storage"] = storage
+        return storage
+
+    def _refit(self, coeffs: np.ndarray, basis: np.ndarray, stored: np.ndarray) -> np.ndarray:
+        """(P, M, K) coefficients c' minimising ‖c'·stored − c·basis‖ per patch and sample (rows beyond each
+        patch's rank stay zero)."""
+        P, K = basis.shape[:2]
+        rank = np.asarray(self.group["pca/rank"][...]).astype(np.int64)
+        out = np.zeros(coeffs.shape, np.float32)
+        step = max(1, self.block_size if "block_size" in self.group.attrs else 64)
+        for a in range(0, P, step):
+            sl = slice(a, min(a + step, P))
+            b = basis[sl].reshape(-1, K, basis[0, 0].size).astype(np.float64)
+            s = stored[sl].reshape(b.shape).astype(np.float64)
+            keep = np.arange(K)[None, :] < rank[sl, None]  # (p, K)
+            b, s = b * keep[..., None], s * keep[..., None]
+            A = np.einsum("pkt,pjt->pkj", b, s)  # basis · storedᵀ
+            G = np.einsum("pkt,pjt->pkj", s, s) + np.einsum("pk,kj->pkj", ~keep, np.eye(K))
+            T = np.linalg.solve(G, np.swapaxes(A, 1, 2))  # G⁻¹ Aᵀ, so c' = c A G⁻¹ = c Tᵀ
+            out[sl] = np.einsum("pmk,pjk->pmj", coeffs[sl].astype(np.float64), T) * keep[:, None, :]
+        return out
+
     def consolidate(self) -> None:
-        zarr.consolidate_metadata(self.group.store)
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # zarr warns that consolidated metadata is not in the v3 spec yet
+            zarr.consolidate_metadata(self.group.store)
