@@ -43,7 +43,8 @@ EXCLUSION_KINDS = ("outside", "occluded", "backfacing", "grazing", "shadowed", "
 # a quantised array's ``<name>_scale`` companion counts with it
 APPEARANCE_ARRAYS = ("phong/kd", "phong/ks", "phong/p", "phong/diffuse", "phong/lobe", "pca/mean", "pca/basis",
                      "pca/rank", "pca/coeffs", "samples/dirs", "samples/valid")
-GEOMETRY_ARRAYS = ("mesh/vertices", "mesh/faces", "mesh/face_patch", "patches/texel_face", "patches/texel_bary",
+GEOMETRY_ARRAYS = ("mesh/vertices", "mesh/faces", "mesh/face_patch", "mesh/vertex_normals", "patches/texel_face",
+                   "patches/texel_bary", "patches/uv_origin", "patches/uv_axes",
                    "patches/texel_position", "patches/texel_normal", "patches/texel_inside", "patches/frame",
                    "patches/centre", "samples/camera_position", "samples/lamp_position")
 SCALE_SUFFIX = "_scale"
@@ -83,6 +84,59 @@ def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...]) -> tuple[np.ndarr
     scale = np.where(peak > 0, peak / top, 1.0).astype(np.float32)
     q = np.clip(np.rint(x / scale), -top, top).astype(dtype)
     return q, scale
+
+
+# arrays a packed store may keep without chunks, derived on reading from the others (docs/stores.md,
+# "Storage"): the array's attribute ``derived`` says from what
+DERIVED = {
+    "patches/texel_bary": "closest point of the texel's grid point (patches/uv_origin, uv_axes) in its face "
+                          "patches/texel_face (1/3 each where the face is -1)",
+    "patches/texel_position": "sum_k texel_bary[k] * mesh/vertices[mesh/faces[texel_face]][k] (0 where the face "
+                              "is -1)",
+    "patches/texel_normal": "unit(sum_k texel_bary[k] * mesh/vertex_normals[mesh/faces[texel_face]][k]) (the "
+                            "patch normal where the face is -1)",
+    "samples/dirs": "local angles in patches/frame of the unit vectors from patches/centre to "
+                    "samples/lamp_position[m] (θl, φl) and samples/camera_position[m] (θv, φv)",
+}
+# how close a derived array must come to the stored one for pack to drop its chunks
+DERIVE_TOLERANCE = {"patches/texel_bary": 1e-3, "patches/texel_position": 1e-2, "patches/texel_normal": 0.2,
+                    "samples/dirs": 0.05}  # barycentric, mm, degrees, degrees
+
+
+def grid_points(uv_origin: np.ndarray, uv_axes: np.ndarray, S: int) -> np.ndarray:
+    """(P, S, S, 3) texel grid points: origin + (j+½)/S·axes[0] + (i+½)/S·axes[1]."""
+    f = (np.arange(S) + 0.5) / S
+    o, a = np.asarray(uv_origin, np.float64), np.asarray(uv_axes, np.float64)
+    return (o[:, None, None] + f[None, None, :, None] * a[:, None, None, 0]
+            + f[None, :, None, None] * a[:, None, None, 1])
+
+
+def closest_barycentric(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(N, 3) barycentric coordinates of the closest point to x (N, 3) in the triangles tri (N, 3, 3)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    e0, e1, d = b - a, c - a, x - a
+    d00, d01, d11 = np.sum(e0 * e0, 1), np.sum(e0 * e1, 1), np.sum(e1 * e1, 1)
+    d20, d21 = np.sum(d * e0, 1), np.sum(d * e1, 1)
+    den = d00 * d11 - d01 * d01
+    den = np.where(np.abs(den) > 1e-30, den, 1e-30)
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    out = np.stack([1 - v - w, v, w], 1)
+    outside = (out < 0).any(1)
+    if outside.any():  # the nearest point of the three edges
+        xo, ao, bo, co = x[outside], a[outside], b[outside], c[outside]
+        best_d = np.full(len(xo), np.inf)
+        best = np.zeros((len(xo), 3))
+        for (p, q, i, j) in ((ao, bo, 0, 1), (bo, co, 1, 2), (co, ao, 2, 0)):
+            e = q - p
+            t = np.clip(np.sum((xo - p) * e, 1) / np.maximum(np.sum(e * e, 1), 1e-30), 0, 1)
+            dist = np.sum((p + t[:, None] * e - xo) ** 2, 1)
+            take = dist < best_d
+            bc = np.zeros((len(xo), 3))
+            bc[:, i], bc[:, j] = 1 - t, t
+            best[take], best_d[take] = bc[take], dist[take]
+        out[outside] = best
+    return out
 
 
 class NotABTFStore(ValueError):
@@ -192,12 +246,52 @@ class BTFStore:
         array (one with a ``<name>_scale`` companion, :meth:`pack`) comes back as float32 values: ``sel`` is
         then ``...``, an int or a slice along the first axis (P)."""
         where = self.url or "BTF store"
+        if name in DERIVED and name in self.group and self.group[name].attrs.get("derived"):
+            return self._derived(name)[sel]
         data = damage.read(self.group, name, where, sel)
         scale_name = name + SCALE_SUFFIX
         if scale_name not in self.group:
             return data
         scale = damage.read(self.group, scale_name, where, sel)
         return (data.astype(np.float32) * scale).astype(np.float32)
+
+    def _derived(self, name: str) -> np.ndarray:
+        """A :data:`DERIVED` array computed from the arrays it derives from (cached, float32)."""
+        cache = self.__dict__.setdefault("_derived_cache", {})
+        if name in cache:
+            return cache[name]
+        g = self.group
+        if name == "samples/dirs":
+            from lightdome.core.conventions import local_angles
+
+            frame = np.asarray(self._a("patches/frame"), np.float64)[:, None]  # (P, 1, 3, 3)
+            centre = np.asarray(self._a("patches/centre"), np.float64)[:, None]
+            lamp = np.asarray(self._a("samples/lamp_position"), np.float64).reshape(1, -1, 3)
+            cam = np.asarray(self._a("samples/camera_position"), np.float64).reshape(1, -1, 3)
+            out = np.stack([*local_angles(frame, lamp - centre), *local_angles(frame, cam - centre)], -1)
+        else:
+            face = np.asarray(self._a("patches/texel_face"), np.int64)
+            ok = face >= 0
+            P, S = face.shape[:2]
+            verts = np.asarray(self._a("mesh/vertices"), np.float64)
+            faces = np.asarray(self._a("mesh/faces"), np.int64)
+            bary = (np.asarray(self._a("patches/texel_bary"), np.float64) if name != "patches/texel_bary"
+                    else None)
+            if bary is None:
+                grid = grid_points(self._a("patches/uv_origin"), self._a("patches/uv_axes"), S)
+                bary = np.full((P, S, S, 3), 1 / 3)
+                bary[ok] = closest_barycentric(grid[ok], verts[faces[face[ok]]])
+                out = bary
+            elif name == "patches/texel_position":
+                out = np.zeros((P, S, S, 3))
+                out[ok] = np.einsum("nk,nkj->nj", bary[ok], verts[faces[face[ok]]])
+            else:  # texel_normal
+                vn = np.asarray(self._a("mesh/vertex_normals"), np.float64)
+                out = np.broadcast_to(np.asarray(self._a("patches/frame"), np.float64)[:, None, None, 2],
+                                      (P, S, S, 3)).copy()
+                out[ok] = normalize(np.einsum("nk,nkj->nj", bary[ok], vn[faces[face[ok]]]))
+        cache[name] = out.astype(np.float32)
+        return cache[name]
 
     def has(self, name: str) -> bool:
         return name in self.group
@@ -409,14 +503,20 @@ class BTFStore:
                 "raw_object_bytes": raw, "compression_ratio": raw / renderer if renderer else None}
 
     # ---- packing: quantised, compressed storage of what a renderer reads ---------------------------------
-    def pack(self, profile: str = "q8", level: int = ZSTD_LEVEL) -> dict:
+    def pack(self, profile: str = "q8", level: int = ZSTD_LEVEL, *, derive: bool = False,
+             normal_smoothing_mm: float | None = None) -> dict:
         """Rewrite the arrays a renderer reads (:data:`APPEARANCE_ARRAYS`, :data:`GEOMETRY_ARRAYS`) in place
         with the dtypes of ``STORAGE_PROFILES[profile]`` and Blosc/zstd ``level`` with byte shuffle; names,
         shapes and chunks stay. A quantised array ``a`` is stored as integers with a float32 companion
         ``a_scale`` (size 1 on the axes it is shared along): value = a × a_scale. The coefficients are first
         refitted (least squares, per patch) against the eigen-textures as stored, so that a reader's
         ``coeffs @ basis`` is the nearest to the unpacked store's; then they are stored. Idempotent up to
-        rounding; ``attrs.storage`` records the profile. Returns that record. Needs a writable store."""
+        rounding; ``attrs.storage`` records the profile. Returns that record. Needs a writable store.
+
+        ``derive``: the :data:`DERIVED` arrays whose derivation comes within :data:`DERIVE_TOLERANCE` of
+        the stored values keep no chunks (the texel normals from ``mesh/vertex_normals``, written here: the
+        pipeline's smoothed vertex normals, ``normal_smoothing_mm`` or the store's
+        ``provenance.parameters.normal_smoothing_mm``); readers of :meth:`_a` derive them."""
         spec = STORAGE_PROFILES[profile]
         g = self.group
         names = [n for n in APPEARANCE_ARRAYS + GEOMETRY_ARRAYS if n in g]
@@ -455,8 +555,70 @@ class BTFStore:
                 del g[sname]
             record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {})}
         storage = {"profile": profile, "codec": f"blosc zstd {level} shuffle", "arrays": record}
+        if derive:
+            storage["derived"], storage["derive_errors"] = self._derive_arrays(data, level, normal_smoothing_mm)
+            for n in storage["derived"]:
+                record[n] = {"dtype": record[n]["dtype"], "derived": DERIVED[n]}
         g.attrs["storage"] = storage
         return storage
+
+    def _derive_arrays(self, data: dict, level: int, normal_smoothing_mm: float | None
+                       ) -> tuple[list[str], dict[str, float]]:
+        """Drop the chunks of every :data:`DERIVED` array that can be derived within tolerance of ``data``
+        (the values before packing); returns (the arrays dropped, the largest error of each tried)."""
+        g = self.group
+        have = {n for n in DERIVED if n in g}
+        radius = normal_smoothing_mm
+        if radius is None:
+            radius = (self.provenance.get("parameters") or {}).get("normal_smoothing_mm")
+        if "patches/texel_normal" in have and radius is not None:
+            from lightdome.core.patches import smoothed_vertex_normals
+
+            vn = smoothed_vertex_normals(np.asarray(g["mesh/vertices"][...], np.float64),
+                                         np.asarray(g["mesh/faces"][...]), float(radius))
+            g.create_array("mesh/vertex_normals", shape=vn.shape, chunks=vn.shape, dtype="float16",
+                           compressors=packed_codec(level), overwrite=True)
+            g["mesh/vertex_normals"][...] = vn.astype(np.float16)
+        ok = np.asarray(g["patches/texel_face"][...]) >= 0 if "patches/texel_face" in g else None
+
+        def unit(a):  # θ, φ (degrees) pairs → unit vectors
+            t, p = np.radians(a[..., 0::2]), np.radians(a[..., 1::2])
+            return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1)
+
+        def error(name, new, old):
+            new, old = np.asarray(new, np.float64), np.asarray(old, np.float64)
+            if name == "samples/dirs":
+                return float(np.degrees(np.arccos(np.clip(np.sum(unit(new) * unit(old), -1), -1, 1))).max())
+            new, old = new[ok], old[ok]
+            if name == "patches/texel_normal":
+                return float(np.degrees(np.arccos(np.clip(np.sum(new * old, -1), -1, 1))).max())
+            return float(np.abs(new - old).max())
+
+        needs = {"samples/dirs": ("patches/frame", "patches/centre", "samples/lamp_position",
+                                  "samples/camera_position"),
+                 "patches/texel_bary": ("patches/uv_origin", "patches/uv_axes", "patches/texel_face"),
+                 "patches/texel_position": ("patches/texel_face", "mesh/vertices", "mesh/faces"),
+                 "patches/texel_normal": ("patches/texel_face", "mesh/vertex_normals")}
+        dropped, errors = [], {}
+        for name in ("samples/dirs", "patches/texel_bary", "patches/texel_position", "patches/texel_normal"):
+            if name not in have or any(n not in g for n in needs[name]) or (ok is None and name != "samples/dirs"):
+                continue
+            self.__dict__.pop("_derived_cache", None)
+            try:
+                err = error(name, self._derived(name), data[name])
+            except Exception:  # something to derive from is not as documented: keep the array
+                continue
+            errors[name] = round(err, 6)
+            if not err <= DERIVE_TOLERANCE[name]:
+                continue
+            old = g[name]
+            shape, chunks, dtype, fill = old.shape, old.chunks, old.dtype, old.fill_value
+            g.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill,
+                           compressors=packed_codec(level), overwrite=True)  # no chunks: all derived
+            g[name].attrs["derived"] = DERIVED[name]
+            dropped.append(name)
+        self.__dict__.pop("_derived_cache", None)
+        return dropped, errors
 
     def _refit(self, coeffs: np.ndarray, basis: np.ndarray, stored: np.ndarray) -> np.ndarray:
         """(P, M, K) coefficients c' minimising ‖c'·stored − c·basis‖ per patch and sample (rows beyond each

@@ -1,0 +1,100 @@
+"""Rate–distortion of the BTF store (not a test): store bytes, compression ratio and object-pixel PSNR.
+
+    PYTHONPATH=services .venv/bin/python bench/bench_compression.py STORE.zarr [STORE2.zarr ...]
+        [--scene can] [--random 12] [--size 384] [--seed 0] [--profiles asis,float32,float16,q16,q8]
+        [--level 9] [--work /tmp/bench-compression] [--json out.json]
+
+For every store given (e.g. the pipeline's output with the default ``max_rank`` and one processed with
+``--params '{"max_rank": 8}'``) and every storage profile (``asis``: the store as the pipeline wrote it;
+the others: a copy packed with ``BTFStore.pack(profile)``, lightdome.stores.btf.STORAGE_PROFILES), prints
+
+* the renderer's bytes as stored (``BTFStore.byte_counts``: appearance, geometry, metadata) and the
+  compression ratio = raw captured object pixels (silhouette pixels × frames × 3 bytes) ÷ those bytes,
+* object-pixel PSNR of ``lightdome evaluate COPY --scene can --random 12 --size 384 --json``
+  (``summary.{undeformed,deformed}.full.psnr_object``; run in-process here, the same function),
+* the PSNR difference to the first row (the first store as written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
+def psnr_of(store: str, scene: str, n: int, size: int, seed: int) -> dict:
+    from lightdome.render.evaluate import evaluate
+
+    rep = evaluate(store, scene, size=size, n_random=n, seed=seed, methods=None)
+    s = rep["summary"]
+    return {"undeformed": s["undeformed"]["full"]["psnr_object"], "deformed": s["deformed"]["full"]["psnr_object"]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("stores", nargs="+")
+    ap.add_argument("--scene", default="can")
+    ap.add_argument("--random", type=int, default=12)
+    ap.add_argument("--size", type=int, default=384)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--profiles", default="asis,float32,float16,q16,q8")
+    ap.add_argument("--level", type=int, default=9)
+    ap.add_argument("--work", default="/tmp/bench-compression")
+    ap.add_argument("--json", default=None, help="also write the rows here")
+    ap.add_argument("--no-psnr", action="store_true", help="bytes only (no evaluation)")
+    a = ap.parse_args()
+    from lightdome.stores.btf import BTFStore
+
+    work = Path(a.work)
+    work.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for src in a.stores:
+        st0 = BTFStore.open(src)
+        label = f"{Path(src).name} (max_rank {st0.max_rank})"
+        for prof in a.profiles.split(","):
+            t0 = time.perf_counter()
+            if prof == "asis":
+                path = src
+            else:
+                path = str(work / f"{Path(src).name.removesuffix('.zarr')}-{prof}.zarr")
+                shutil.rmtree(path, ignore_errors=True)
+                shutil.copytree(src, path)
+                st = BTFStore.open(path, "r+")
+                st.pack(prof, level=a.level)
+                st.consolidate()
+            bc = BTFStore.open(path).byte_counts()
+            t_pack = time.perf_counter() - t0
+            row = {"store": label, "profile": prof, "renderer_bytes": bc["renderer"],
+                   "appearance": bc["appearance"], "geometry": bc["geometry"], "metadata": bc["metadata"],
+                   "total_bytes": bc["total"], "raw_object_bytes": bc["raw_object_bytes"],
+                   "ratio": bc["compression_ratio"], "pack_s": round(t_pack, 1),
+                   "top_arrays": dict(list(bc["arrays"].items())[:6])}
+            if not a.no_psnr:
+                row.update(psnr_of(path, a.scene, a.random, a.size, a.seed))
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+    base = rows[0]
+    print(f"\nraw captured object pixels: {base['raw_object_bytes'] / 1e6:.2f} MB "
+          f"({a.random} random requests at {a.size}², seed {a.seed}, scene {a.scene})")
+    print(f"{'store':28s}{'profile':9s}{'renderer MB':>12s}{'appear.':>9s}{'geom.':>8s}{'meta':>7s}"
+          f"{'ratio':>8s}{'PSNR und.':>10s}{'PSNR def.':>10s}{'Δ und.':>8s}{'Δ def.':>8s}")
+    for r in rows:
+        line = (f"{r['store'][:27]:28s}{r['profile']:9s}{r['renderer_bytes'] / 1e6:12.2f}{r['appearance'] / 1e6:9.2f}"
+                f"{r['geometry'] / 1e6:8.2f}{r['metadata'] / 1e6:7.2f}{r['ratio']:8.2f}")
+        if "undeformed" in r:
+            line += (f"{r['undeformed']:10.2f}{r['deformed']:10.2f}{r['undeformed'] - base['undeformed']:8.2f}"
+                     f"{r['deformed'] - base['deformed']:8.2f}")
+        print(line)
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
