@@ -1,16 +1,17 @@
 """Rate–distortion of the BTF store (not a test): store bytes, compression ratio and object-pixel PSNR.
 
     PYTHONPATH=services .venv/bin/python bench/bench_compression.py STORE.zarr [STORE2.zarr ...]
-        [--scene can] [--random 12] [--size 384] [--seed 0] [--profiles asis,float32,float16,q16,q8]
+        [--scene can] [--random 12] [--size 384] [--seed 0] [--profiles asis,float16,q16,q8,q8d]
         [--level 9] [--work /tmp/bench-compression] [--json out.json]
 
 For every store given (e.g. the pipeline's output with the default ``max_rank`` and one processed with
 ``--params '{"max_rank": 8}'``) and every storage profile (``asis``: the store as the pipeline wrote it;
-the others: a copy packed with ``BTFStore.pack(profile)``, lightdome.stores.btf.STORAGE_PROFILES), prints
+the others: a copy packed with ``BTFStore.pack(profile)``, lightdome.stores.btf.STORAGE_PROFILES; a trailing
+``d``, e.g. ``q8d``: ``pack(profile, derive=True)``, the derivable geometry and directions without chunks), prints
 
 * the renderer's bytes as stored (``BTFStore.byte_counts``: appearance, geometry, metadata) and the
   compression ratio = raw captured object pixels (silhouette pixels × frames × 3 bytes) ÷ those bytes,
-* object-pixel PSNR of ``lightdome evaluate COPY --scene can --random 12 --size 384 --json``
+* object-pixel PSNR of ``lightdome evaluate COPY --scene can --random 12 --size 384 --methods full --json``
   (``summary.{undeformed,deformed}.full.psnr_object``; run in-process here, the same function),
 * the PSNR difference to the first row (the first store as written).
 """
@@ -28,10 +29,40 @@ from pathlib import Path
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 
+_TRUTH: dict = {}
+
+
+def _cache_truth() -> None:
+    """The truth images are the same for every store of a scene: render each request once per run."""
+    import lightdome.sim.truth as truth
+
+    if getattr(truth, "_bench_cached", False):
+        return
+    orig = truth.renderer_for
+
+    def renderer_for(*a, **kw):
+        r = orig(*a, **kw)
+        inner = r.render_request
+
+        def render_request(req, *args, **kw):
+            key = (req.model_dump_json() if hasattr(req, "model_dump_json") else json.dumps(req, sort_keys=True),
+                   args, tuple(sorted(kw.items())))
+            if key not in _TRUTH:
+                _TRUTH[key] = inner(req, *args, **kw)
+            return _TRUTH[key]
+
+        r.render_request = render_request
+        return r
+
+    truth.renderer_for, truth._bench_cached = renderer_for, True
+
+
 def psnr_of(store: str, scene: str, n: int, size: int, seed: int) -> dict:
     from lightdome.render.evaluate import evaluate
 
-    rep = evaluate(store, scene, size=size, n_random=n, seed=seed, methods=None)
+    _cache_truth()
+
+    rep = evaluate(store, scene, size=size, n_random=n, seed=seed, methods={"full": {}})  # the service default
     s = rep["summary"]
     return {"undeformed": s["undeformed"]["full"]["psnr_object"], "deformed": s["deformed"]["full"]["psnr_object"]}
 
@@ -43,7 +74,7 @@ def main() -> int:
     ap.add_argument("--random", type=int, default=12)
     ap.add_argument("--size", type=int, default=384)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--profiles", default="asis,float32,float16,q16,q8")
+    ap.add_argument("--profiles", default="asis,float16,q16,q8,q8d")
     ap.add_argument("--level", type=int, default=9)
     ap.add_argument("--work", default="/tmp/bench-compression")
     ap.add_argument("--json", default=None, help="also write the rows here")
@@ -66,7 +97,7 @@ def main() -> int:
                 shutil.rmtree(path, ignore_errors=True)
                 shutil.copytree(src, path)
                 st = BTFStore.open(path, "r+")
-                st.pack(prof, level=a.level)
+                st.pack(prof.removesuffix("d"), level=a.level, derive=prof.endswith("d"))
                 st.consolidate()
             bc = BTFStore.open(path).byte_counts()
             t_pack = time.perf_counter() - t0

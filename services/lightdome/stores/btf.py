@@ -56,7 +56,7 @@ SCALE_SUFFIX = "_scale"
 # every profile but "float32"; mesh vertices and sample directions stay float32 (they are small).
 _GEOMETRY16 = {n: ("float16", None) for n in ("patches/texel_bary", "patches/texel_position",
                                                "patches/texel_normal")}
-STORAGE_PROFILES: dict[str, dict[str, tuple[str, tuple[int, ...] | None]]] = {
+STORAGE_PROFILES: dict[str, dict[str, tuple]] = {
     "float32": {n: ("float32", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis", "pca/coeffs")},
     "float16": {**{n: ("float16", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis",
                                                    "pca/coeffs")}, **_GEOMETRY16},
@@ -65,6 +65,12 @@ STORAGE_PROFILES: dict[str, dict[str, tuple[str, tuple[int, ...] | None]]] = {
     "q8": {"phong/kd": ("int8", (1, 2)), "phong/ks": ("int8", (1, 2)), "pca/mean": ("int8", (1, 2)),
            "pca/basis": ("int8", (2, 3, 4)), "pca/coeffs": ("int8", (1,)), **_GEOMETRY16},
 }
+# fewer levels in the same int8 (zstd packs the lower entropy): kd, ks, mean and eigen-textures with 2^(b-1)-1
+# levels each side of zero, coefficients 8-bit
+for _b in (6, 5, 4):
+    STORAGE_PROFILES[f"q{_b}"] = {**STORAGE_PROFILES["q8"], **{
+        n: ("int8", axes, _b) for n, axes in (("phong/kd", (1, 2)), ("phong/ks", (1, 2)), ("pca/mean", (1, 2)),
+                                              ("pca/basis", (2, 3, 4)))}}
 ZSTD_LEVEL = 9  # the Blosc/zstd level of packed arrays (byte shuffle)
 
 
@@ -75,10 +81,12 @@ def packed_codec(level: int = ZSTD_LEVEL):
     return BloscCodec(cname="zstd", clevel=level, shuffle="shuffle")
 
 
-def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
     """(q, scale): signed integers of ``dtype`` with ``x ≈ q * scale`` (round to nearest), one scale (float32,
-    size 1 on ``axes``) per slice over ``axes``: max |x| / (2^(bits-1) - 1), 1 where a slice is all zero."""
-    top = np.iinfo(dtype).max
+    size 1 on ``axes``) per slice over ``axes``: max |x| / (2^(bits-1) - 1), 1 where a slice is all zero;
+    ``bits`` defaults to the dtype's."""
+    top = np.iinfo(dtype).max if bits is None else 2 ** (bits - 1) - 1
     x = np.asarray(x, np.float64)
     peak = np.max(np.abs(x), axis=axes, keepdims=True) if x.size else np.ones([1] * x.ndim)
     scale = np.where(peak > 0, peak / top, 1.0).astype(np.float32)
@@ -260,7 +268,6 @@ class BTFStore:
         cache = self.__dict__.setdefault("_derived_cache", {})
         if name in cache:
             return cache[name]
-        g = self.group
         if name == "samples/dirs":
             from lightdome.core.conventions import local_angles
 
@@ -522,22 +529,21 @@ class BTFStore:
         names = [n for n in APPEARANCE_ARRAYS + GEOMETRY_ARRAYS if n in g]
         data = {n: self._a(n) for n in names}
         new: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
-        for n in names:
-            dtype, axes = spec.get(n, (None, None))
-            x = data[n]
+        def stored(n, x):
+            dtype, axes, *bits = spec.get(n, (None, None))
             if dtype is None:  # not in the profile: as it is (float32 where it was quantised)
-                new[n] = (x, None)
-            elif axes is None:
-                new[n] = (x.astype(dtype), None)
-            else:
-                new[n] = quantise(x, dtype, axes)
+                return x, None
+            if axes is None:
+                return x.astype(dtype), None
+            return quantise(x, dtype, axes, *bits)
+
+        for n in names:
+            new[n] = stored(n, data[n])
         if "pca/basis" in new and "pca/coeffs" in new and "pca/rank" in g:
             q, sc = new["pca/basis"]
-            stored = q.astype(np.float32) * sc if sc is not None else q.astype(np.float32)
-            coeffs = self._refit(data["pca/coeffs"], data["pca/basis"], stored)
-            dtype, axes = spec.get("pca/coeffs", (None, None))
-            new["pca/coeffs"] = (quantise(coeffs, dtype, axes) if axes is not None
-                                 else (coeffs.astype(dtype or np.float32), None))
+            as_read = q.astype(np.float32) * sc if sc is not None else q.astype(np.float32)
+            coeffs = self._refit(data["pca/coeffs"], data["pca/basis"], as_read)
+            new["pca/coeffs"] = stored("pca/coeffs", coeffs)
         record = {}
         for n in names:
             q, sc = new[n]
