@@ -97,6 +97,8 @@ def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int | None 
 # arrays a packed store may keep without chunks, derived on reading from the others (docs/stores.md,
 # "Storage"): the array's attribute ``derived`` says from what
 DERIVED = {
+    "patches/texel_face": "the mesh face closest to the texel's grid point (patches/uv_origin, uv_axes), -1 where "
+                          "that closest point is farther than half the patch side |uv_axes[0]| from it",
     "patches/texel_bary": "closest point of the texel's grid point (patches/uv_origin, uv_axes) in its face "
                           "patches/texel_face (1/3 each where the face is -1)",
     "patches/texel_position": "sum_k texel_bary[k] * mesh/vertices[mesh/faces[texel_face]][k] (0 where the face "
@@ -107,8 +109,9 @@ DERIVED = {
                     "samples/lamp_position[m] (θl, φl) and samples/camera_position[m] (θv, φv)",
 }
 # how close a derived array must come to the stored one for pack to drop its chunks
-DERIVE_TOLERANCE = {"patches/texel_bary": 1e-3, "patches/texel_position": 1e-2, "patches/texel_normal": 0.2,
-                    "samples/dirs": 0.05}  # barycentric, mm, degrees, degrees
+# (face: the distance between the texel's points on either face, where they differ; bary: where they do not)
+DERIVE_TOLERANCE = {"patches/texel_face": 0.05, "patches/texel_bary": 1e-3, "patches/texel_position": 0.05,
+                    "patches/texel_normal": 0.2, "samples/dirs": 0.05}  # mm, barycentric, mm, degrees, degrees
 
 
 def grid_points(uv_origin: np.ndarray, uv_axes: np.ndarray, S: int) -> np.ndarray:
@@ -276,6 +279,21 @@ class BTFStore:
             lamp = np.asarray(self._a("samples/lamp_position"), np.float64).reshape(1, -1, 3)
             cam = np.asarray(self._a("samples/camera_position"), np.float64).reshape(1, -1, 3)
             out = np.stack([*local_angles(frame, lamp - centre), *local_angles(frame, cam - centre)], -1)
+        elif name == "patches/texel_face":
+            import open3d as o3d
+
+            axes = np.asarray(self._a("patches/uv_axes"), np.float64)
+            S = self.patch_size
+            grid = grid_points(self._a("patches/uv_origin"), axes, S).reshape(-1, 3).astype(np.float32)
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(o3d.core.Tensor(np.asarray(self._a("mesh/vertices"), np.float32)),
+                                o3d.core.Tensor(np.asarray(self._a("mesh/faces"), np.uint32)))
+            ans = scene.compute_closest_points(o3d.core.Tensor(grid))
+            prim = ans["primitive_ids"].numpy().astype(np.int64)
+            side = np.repeat(np.linalg.norm(axes[:, 0], axis=1), S * S)
+            far = np.linalg.norm(ans["points"].numpy().astype(np.float64) - grid, axis=1) > 0.5 * side
+            cache[name] = np.where(far, -1, prim).astype(np.int32).reshape(-1, S, S)
+            return cache[name]
         else:
             face = np.asarray(self._a("patches/texel_face"), np.int64)
             ok = face >= 0
@@ -585,7 +603,8 @@ class BTFStore:
             g.create_array("mesh/vertex_normals", shape=vn.shape, chunks=vn.shape, dtype="float16",
                            compressors=packed_codec(level), overwrite=True)
             g["mesh/vertex_normals"][...] = vn.astype(np.float16)
-        ok = np.asarray(g["patches/texel_face"][...]) >= 0 if "patches/texel_face" in g else None
+        face0 = np.asarray(g["patches/texel_face"][...]) if "patches/texel_face" in g else None
+        ok = face0 >= 0 if face0 is not None else None
 
         def unit(a):  # θ, φ (degrees) pairs → unit vectors
             t, p = np.radians(a[..., 0::2]), np.radians(a[..., 1::2])
@@ -595,18 +614,38 @@ class BTFStore:
             new, old = np.asarray(new, np.float64), np.asarray(old, np.float64)
             if name == "samples/dirs":
                 return float(np.degrees(np.arccos(np.clip(np.sum(unit(new) * unit(old), -1), -1, 1))).max())
-            new, old = new[ok], old[ok]
+            if name == "patches/texel_face":  # the same texels on the surface, each on the same point
+                if not np.array_equal(new >= 0, ok):
+                    return float("inf")
+                verts = np.asarray(self._a("mesh/vertices"), np.float64)
+                faces = np.asarray(self._a("mesh/faces"), np.int64)
+                differ = ok & (new != old)
+                if not differ.any():
+                    return 0.0
+                grid = grid_points(self._a("patches/uv_origin"), self._a("patches/uv_axes"), self.patch_size)
+                x = grid[differ]
+                pts = []
+                for f in (new[differ].astype(np.int64), old[differ].astype(np.int64)):
+                    tri = verts[faces[f]]
+                    pts.append(np.einsum("nk,nkj->nj", closest_barycentric(x, tri), tri))
+                return float(np.linalg.norm(pts[0] - pts[1], axis=1).max())
+            sel = ok
+            if name == "patches/texel_bary":  # the same face: the same barycentrics
+                sel = ok & (np.asarray(self._a("patches/texel_face")) == face0)
+            new, old = new[sel], old[sel]
             if name == "patches/texel_normal":
                 return float(np.degrees(np.arccos(np.clip(np.sum(new * old, -1), -1, 1))).max())
             return float(np.abs(new - old).max())
 
-        needs = {"samples/dirs": ("patches/frame", "patches/centre", "samples/lamp_position",
+        needs = {"patches/texel_face": ("patches/uv_origin", "patches/uv_axes", "mesh/vertices", "mesh/faces"),
+                 "samples/dirs": ("patches/frame", "patches/centre", "samples/lamp_position",
                                   "samples/camera_position"),
                  "patches/texel_bary": ("patches/uv_origin", "patches/uv_axes", "patches/texel_face"),
                  "patches/texel_position": ("patches/texel_face", "mesh/vertices", "mesh/faces"),
                  "patches/texel_normal": ("patches/texel_face", "mesh/vertex_normals")}
         dropped, errors = [], {}
-        for name in ("samples/dirs", "patches/texel_bary", "patches/texel_position", "patches/texel_normal"):
+        for name in ("samples/dirs", "patches/texel_face", "patches/texel_bary", "patches/texel_position",
+                     "patches/texel_normal"):
             if name not in have or any(n not in g for n in needs[name]) or (ok is None and name != "samples/dirs"):
                 continue
             self.__dict__.pop("_derived_cache", None)
