@@ -11,7 +11,7 @@ import pytest
 from lightdome.models.render_request import RenderRequest
 from lightdome.render.btfdata import load_btf
 from lightdome.render.engine import render
-from lightdome.stores.btf import BTFStore, quantise
+from lightdome.stores.btf import BTFStore, quantise, quantise_affine
 
 from .synth import write_store
 
@@ -26,7 +26,7 @@ def packed(tmp_path_factory):
     d = tmp_path_factory.mktemp("packed")
     ref = write_store(d / "ref.zarr", phong_normals="texel", diffuse="alternate", lobes="all")
     out = {"ref": ref}
-    for prof in ("float16", "q16", "q8", "q8d"):
+    for prof in ("float16", "q16", "q8", "q8d", "a4d"):
         path = d / f"{prof}.zarr"
         shutil.copytree(ref, path)
         st = BTFStore.open(str(path), "r+")
@@ -42,15 +42,17 @@ def test_quantise_round_trips_within_half_a_step():
     assert q.dtype == np.int8 and s.shape == (4, 3, 1)
     assert np.all(np.abs(q * s - x) <= s / 2 + 1e-12)
     assert np.all(q[:, 2] == 0)  # an all-zero slice: zeros (scale 1)
+    q, s, o = quantise_affine(x + 100, "uint8", (2,), 4)
+    assert q.max() <= 15 and np.all(np.abs(q * s + o - (x + 100)) <= s / 2 + 1e-4)
 
 
-@pytest.mark.parametrize("prof,tol", [("float16", 0.05), ("q16", 0.01), ("q8", 0.5), ("q8d", 0.5)])
+@pytest.mark.parametrize("prof,tol", [("float16", 0.05), ("q16", 0.01), ("q8", 0.5), ("q8d", 0.5), ("a4d", 2.0)])
 def test_a_packed_store_reads_back_and_renders_like_the_float32_one(packed, rasterizer, prof, tol):
     st = BTFStore.open(packed[prof])
     g = st.group
     assert st.attrs["storage"]["profile"] == prof.removesuffix("d")
     if prof != "float16":
-        assert g["pca/basis"].dtype == (np.int8 if "8" in prof else np.int16)
+        assert g["pca/basis"].dtype == (np.int16 if "16" in prof else np.int8)
         assert "pca/basis_scale" in g
     ref = BTFStore.open(packed["ref"])
     # names and shapes stay; readers get float32

@@ -47,7 +47,7 @@ GEOMETRY_ARRAYS = ("mesh/vertices", "mesh/faces", "mesh/face_patch", "mesh/verte
                    "patches/texel_bary", "patches/uv_origin", "patches/uv_axes",
                    "patches/texel_position", "patches/texel_normal", "patches/texel_inside", "patches/frame",
                    "patches/centre", "samples/camera_position", "samples/lamp_position")
-SCALE_SUFFIX = "_scale"
+SCALE_SUFFIX, OFFSET_SUFFIX = "_scale", "_offset"
 
 # storage of the arrays a renderer reads (:meth:`BTFStore.pack`, docs/stores.md "Storage"): array → (dtype,
 # axes a quantisation scale is computed over (the scale is shared along them), None: a plain cast).
@@ -71,6 +71,12 @@ for _b in (6, 5, 4):
     STORAGE_PROFILES[f"q{_b}"] = {**STORAGE_PROFILES["q8"], **{
         n: ("int8", axes, _b) for n, axes in (("phong/kd", (1, 2)), ("phong/ks", (1, 2)), ("pca/mean", (1, 2)),
                                               ("pca/basis", (2, 3, 4)))}}
+# "a<b>": kd and ks with 2^b levels between each patch and channel's minimum and maximum (uint8 with an
+# ``_offset`` companion: value = a × a_scale + a_offset), eigen-textures and mean as q<b+1>, coefficients 8-bit
+for _b in (5, 4, 3):
+    STORAGE_PROFILES[f"a{_b}"] = {**STORAGE_PROFILES[f"q{_b + 1}" if _b + 1 in (6, 5, 4) else "q4"],
+                                  "phong/kd": ("uint8", (1, 2), _b, "affine"),
+                                  "phong/ks": ("uint8", (1, 2), _b, "affine")}
 ZSTD_LEVEL = 9  # the Blosc/zstd level of packed arrays (byte shuffle)
 
 
@@ -148,6 +154,19 @@ def closest_barycentric(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
             best[take], best_d[take] = bc[take], dist[take]
         out[outside] = best
     return out
+
+
+def quantise_affine(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q, scale, offset): unsigned integers in [0, 2^bits - 1] with ``x ≈ q * scale + offset``, offset = the
+    minimum and scale = (max - min) / (2^bits - 1) of each slice over ``axes`` (1 where it is constant)."""
+    top = 2 ** bits - 1
+    x = np.asarray(x, np.float64)
+    lo = np.min(x, axis=axes, keepdims=True)
+    hi = np.max(x, axis=axes, keepdims=True)
+    scale = np.where(hi > lo, (hi - lo) / top, 1.0)
+    q = np.clip(np.rint((x - lo) / scale), 0, top).astype(dtype)
+    return q, scale.astype(np.float32), lo.astype(np.float32)
 
 
 class NotABTFStore(ValueError):
@@ -264,7 +283,10 @@ class BTFStore:
         if scale_name not in self.group:
             return data
         scale = damage.read(self.group, scale_name, where, sel)
-        return (data.astype(np.float32) * scale).astype(np.float32)
+        out = data.astype(np.float32) * scale
+        if name + OFFSET_SUFFIX in self.group:
+            out = out + damage.read(self.group, name + OFFSET_SUFFIX, where, sel)
+        return out.astype(np.float32)
 
     def _derived(self, name: str) -> np.ndarray:
         """A :data:`DERIVED` array computed from the arrays it derives from (cached, float32)."""
@@ -507,7 +529,7 @@ class BTFStore:
         sizes = self._listing()
         kind_of = {n: "appearance" for n in APPEARANCE_ARRAYS} | {n: "geometry" for n in GEOMETRY_ARRAYS}
         for n, k in list(kind_of.items()):
-            kind_of[n + SCALE_SUFFIX] = k
+            kind_of[n + SCALE_SUFFIX] = kind_of[n + OFFSET_SUFFIX] = k
         groups = {n.rsplit("/", 1)[0] for n in kind_of}
         out = {"appearance": 0, "geometry": 0, "metadata": 0, "other": 0}
         arrays: dict[str, int] = {}
@@ -547,24 +569,26 @@ class BTFStore:
         names = [n for n in APPEARANCE_ARRAYS + GEOMETRY_ARRAYS if n in g]
         data = {n: self._a(n) for n in names}
         new: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
-        def stored(n, x):
-            dtype, axes, *bits = spec.get(n, (None, None))
+        def stored(n, x):  # (stored values, scale or None, offset or None)
+            dtype, axes, *more = spec.get(n, (None, None))
             if dtype is None:  # not in the profile: as it is (float32 where it was quantised)
-                return x, None
+                return x, None, None
             if axes is None:
-                return x.astype(dtype), None
-            return quantise(x, dtype, axes, *bits)
+                return x.astype(dtype), None, None
+            if more[1:] == ["affine"]:
+                return quantise_affine(x, dtype, axes, more[0])
+            return (*quantise(x, dtype, axes, *more), None)
 
         for n in names:
             new[n] = stored(n, data[n])
         if "pca/basis" in new and "pca/coeffs" in new and "pca/rank" in g:
-            q, sc = new["pca/basis"]
+            q, sc, _ = new["pca/basis"]
             as_read = q.astype(np.float32) * sc if sc is not None else q.astype(np.float32)
             coeffs = self._refit(data["pca/coeffs"], data["pca/basis"], as_read)
             new["pca/coeffs"] = stored("pca/coeffs", coeffs)
         record = {}
         for n in names:
-            q, sc = new[n]
+            q, sc, off = new[n]
             old = g[n]
             chunks, fill = tuple(old.chunks), old.fill_value
             g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=fill,
@@ -577,7 +601,15 @@ class BTFStore:
                 g[sname][...] = sc
             elif sname in g:
                 del g[sname]
-            record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {})}
+            oname = n + OFFSET_SUFFIX
+            if off is not None:
+                g.create_array(oname, shape=off.shape, chunks=(chunks[0],) + off.shape[1:], dtype="float32",
+                               fill_value=0, compressors=packed_codec(level), overwrite=True)
+                g[oname][...] = off
+            elif oname in g:
+                del g[oname]
+            record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {}),
+                         **({"offset": oname} if off is not None else {})}
         storage = {"profile": profile, "codec": f"blosc zstd {level} shuffle", "arrays": record}
         if derive:
             storage["derived"], storage["derive_errors"] = self._derive_arrays(data, level, normal_smoothing_mm)
