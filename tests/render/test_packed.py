@@ -40,10 +40,10 @@ def test_quantise_round_trips_within_half_a_step():
     x = np.random.default_rng(0).normal(size=(4, 3, 5)) * np.array([1, 10, 0])[None, :, None]
     q, s = quantise(x, "int8", (2,))
     assert q.dtype == np.int8 and s.shape == (4, 3, 1)
-    assert np.all(np.abs(q * s - x) <= s / 2 + 1e-12)
+    assert np.all(np.abs(q * s.astype(np.float64) - x) <= s / 2 + 1e-12)
     assert np.all(q[:, 2] == 0)  # an all-zero slice: zeros (scale 1)
     q, s, o = quantise_affine(x + 100, "uint8", (2,), 4)
-    assert q.max() <= 15 and np.all(np.abs(q * s + o - (x + 100)) <= s / 2 + 1e-4)
+    assert q.max() <= 15 and np.all(np.abs(q * s.astype(np.float64) + o - (x + 100)) <= s / 2 + 1e-4)
 
 
 @pytest.mark.parametrize("prof,tol", [("float16", 0.05), ("q16", 0.01), ("q8", 0.5), ("q8d", 0.5), ("a4d", 2.0)])

@@ -67,7 +67,7 @@ STORAGE_PROFILES: dict[str, dict[str, tuple]] = {
 }
 # fewer levels in the same int8 (zstd packs the lower entropy): kd, ks, mean and eigen-textures with 2^(b-1)-1
 # levels each side of zero, coefficients 8-bit
-for _b in (6, 5, 4):
+for _b in (6, 5, 4, 3):
     STORAGE_PROFILES[f"q{_b}"] = {**STORAGE_PROFILES["q8"], **{
         n: ("int8", axes, _b) for n, axes in (("phong/kd", (1, 2)), ("phong/ks", (1, 2)), ("pca/mean", (1, 2)),
                                               ("pca/basis", (2, 3, 4)))}}
@@ -95,9 +95,17 @@ def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int | None 
     top = np.iinfo(dtype).max if bits is None else 2 ** (bits - 1) - 1
     x = np.asarray(x, np.float64)
     peak = np.max(np.abs(x), axis=axes, keepdims=True) if x.size else np.ones([1] * x.ndim)
-    scale = np.where(peak > 0, peak / top, 1.0).astype(np.float32)
-    q = np.clip(np.rint(x / scale), -top, top).astype(dtype)
+    scale = _scale_dtype(np.where(peak > 0, peak / top, 1.0))
+    q = np.clip(np.rint(x / scale.astype(np.float64)), -top, top).astype(dtype)
     return q, scale
+
+
+def _scale_dtype(scale: np.ndarray) -> np.ndarray:
+    """Scales as float16 (rounded up, so no value overflows) where float16 holds them to 1e-3, else float32."""
+    s16 = np.nextafter(scale.astype(np.float16), np.float16(np.inf))
+    if np.all(np.isfinite(s16)) and np.all(np.abs(s16.astype(np.float64) / scale - 1) < 2e-3):
+        return s16
+    return scale.astype(np.float32)
 
 
 # arrays a packed store may keep without chunks, derived on reading from the others (docs/stores.md,
@@ -164,9 +172,9 @@ def quantise_affine(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int
     x = np.asarray(x, np.float64)
     lo = np.min(x, axis=axes, keepdims=True)
     hi = np.max(x, axis=axes, keepdims=True)
-    scale = np.where(hi > lo, (hi - lo) / top, 1.0)
-    q = np.clip(np.rint((x - lo) / scale), 0, top).astype(dtype)
-    return q, scale.astype(np.float32), lo.astype(np.float32)
+    scale = _scale_dtype(np.where(hi > lo, (hi - lo) / top, 1.0))
+    q = np.clip(np.rint((x - lo) / scale.astype(np.float64)), 0, top).astype(dtype)
+    return q, scale, lo.astype(np.float32)
 
 
 class NotABTFStore(ValueError):
@@ -276,9 +284,9 @@ class BTFStore:
         array (one with a ``<name>_scale`` companion, :meth:`pack`) comes back as float32 values: ``sel`` is
         then ``...``, an int or a slice along the first axis (P)."""
         where = self.url or "BTF store"
-        if name in DERIVED and name in self.group and self.group[name].attrs.get("derived"):
+        data = damage.read(self.group, name, where, sel)  # DamagedStore first, for any array
+        if name in DERIVED and self.group[name].attrs.get("derived"):
             return self._derived(name)[sel]
-        data = damage.read(self.group, name, where, sel)
         scale_name = name + SCALE_SUFFIX
         if scale_name not in self.group:
             return data
@@ -596,14 +604,16 @@ class BTFStore:
             g[n][...] = q
             sname = n + SCALE_SUFFIX
             if sc is not None:
-                g.create_array(sname, shape=sc.shape, chunks=(chunks[0],) + sc.shape[1:], dtype="float32",
+                g.create_array(sname, shape=sc.shape, chunks=(min(chunks[0], sc.shape[0]),) + sc.shape[1:],
+                               dtype=sc.dtype,
                                fill_value=0, compressors=packed_codec(level), overwrite=True)
                 g[sname][...] = sc
             elif sname in g:
                 del g[sname]
             oname = n + OFFSET_SUFFIX
             if off is not None:
-                g.create_array(oname, shape=off.shape, chunks=(chunks[0],) + off.shape[1:], dtype="float32",
+                g.create_array(oname, shape=off.shape, chunks=(min(chunks[0], off.shape[0]),) + off.shape[1:],
+                               dtype="float32",
                                fill_value=0, compressors=packed_codec(level), overwrite=True)
                 g[oname][...] = off
             elif oname in g:
@@ -630,8 +640,8 @@ class BTFStore:
         if "patches/texel_normal" in have and radius is not None:
             from lightdome.core.patches import smoothed_vertex_normals
 
-            vn = smoothed_vertex_normals(np.asarray(g["mesh/vertices"][...], np.float64),
-                                         np.asarray(g["mesh/faces"][...]), float(radius))
+            vn = smoothed_vertex_normals(np.asarray(self._a("mesh/vertices"), np.float64),
+                                         np.asarray(self._a("mesh/faces")), float(radius))
             g.create_array("mesh/vertex_normals", shape=vn.shape, chunks=vn.shape, dtype="float16",
                            compressors=packed_codec(level), overwrite=True)
             g["mesh/vertex_normals"][...] = vn.astype(np.float16)
