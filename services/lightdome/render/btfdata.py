@@ -319,7 +319,10 @@ def fill_unseen_texels(texel_ok: np.ndarray, arrays: list[np.ndarray]) -> np.nda
 
 
 def load_btf(url: str | Path, name: str | None = None) -> BTFData:
-    """Read a BTF store (docs/stores.md) into memory; raises :class:`NotABTFStore`."""
+    """Read a BTF store (docs/stores.md) into memory; raises :class:`NotABTFStore`. Packed stores
+    (``BTFStore.pack``: float16, quantised with ``_scale``/``_offset``, derived arrays) read the same: every
+    array comes through :class:`BTFStore`, which dequantises and derives, and is upcast here (float32
+    appearance, float64 geometry)."""
     store = BTFStore.open(str(url))
     a = store.attrs
     g = store.group
