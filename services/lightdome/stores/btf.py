@@ -71,6 +71,8 @@ for _b in (6, 5, 4, 3):
     STORAGE_PROFILES[f"q{_b}"] = {**STORAGE_PROFILES["q8"], **{
         n: ("int8", axes, _b) for n, axes in (("phong/kd", (1, 2)), ("phong/ks", (1, 2)), ("pca/mean", (1, 2)),
                                               ("pca/basis", (2, 3, 4)))}}
+# "q43": kd with 4 bits (q4), ks, mean and eigen-textures with 3 (q3)
+STORAGE_PROFILES["q43"] = {**STORAGE_PROFILES["q3"], "phong/kd": STORAGE_PROFILES["q4"]["phong/kd"]}
 # "a<b>": kd and ks with 2^b levels between each patch and channel's minimum and maximum (uint8 with an
 # ``_offset`` companion: value = a × a_scale + a_offset), eigen-textures and mean as q<b+1>, coefficients 8-bit
 for _b in (5, 4, 3):
