@@ -1,0 +1,35 @@
+"""A pipeline store packed (BTFStore.pack): everything derivable is derived, the documented reconstruction
+stays within a small tolerance of the unpacked store's, and the honest byte counts shrink."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+
+from lightdome.stores.btf import DERIVED, BTFStore
+
+
+def test_pack_a_pipeline_store(inline_store, tmp_path):
+    path = str(tmp_path / "packed.zarr")
+    shutil.copytree(inline_store, path)
+    st = BTFStore.open(path, "r+")
+    storage = st.pack("q8", derive=True)
+    st.consolidate()
+    # the pipeline's texel geometry and sample directions follow from the mesh, the grid and the poses
+    assert sorted(storage["derived"]) == sorted(DERIVED), storage["derive_errors"]
+    ref, st = BTFStore.open(inline_store), BTFStore.open(path)
+    for name in DERIVED:
+        assert st.group[name].shape == ref.group[name].shape
+    rank = np.asarray(ref.group["pca/rank"][...])
+    valid = np.asarray(ref.group["samples/valid"][...])
+    for p in np.flatnonzero(valid.any(1))[:: max(1, int(valid.any(1).sum()) // 6)]:
+        m = np.flatnonzero(valid[p])
+        a, b = ref.reconstruct(int(p), m), st.reconstruct(int(p), m)
+        ok = np.asarray(ref.group["patches/texel_face"][int(p)]) >= 0
+        assert np.abs(a - b)[:, ok].max() < 2.0, (p, rank[p])  # 8-bit units
+    before, after = ref.byte_counts(), st.byte_counts()
+    assert after["pixels_source"] == "silhouettes/masks" and after["frames"] == ref.n_samples
+    assert after["raw_object_bytes"] == before["raw_object_bytes"] > 0
+    assert after["renderer"] < before["renderer"] / 3
+    assert after["compression_ratio"] > 3 * before["compression_ratio"]
