@@ -560,7 +560,7 @@ class BTFStore:
                 "raw_object_bytes": raw, "compression_ratio": raw / renderer if renderer else None}
 
     # ---- packing: quantised, compressed storage of what a renderer reads ---------------------------------
-    def pack(self, profile: str = "q8", level: int = ZSTD_LEVEL, *, derive: bool = False,
+    def pack(self, profile: str = "q43", level: int = ZSTD_LEVEL, *, derive: bool = True,
              normal_smoothing_mm: float | None = None) -> dict:
         """Rewrite the arrays a renderer reads (:data:`APPEARANCE_ARRAYS`, :data:`GEOMETRY_ARRAYS`) in place
         with the dtypes of ``STORAGE_PROFILES[profile]`` and Blosc/zstd ``level`` with byte shuffle; names,
