@@ -597,7 +597,8 @@ class BTFStore:
             coeffs = self._refit(data["pca/coeffs"], data["pca/basis"], as_read)
             new["pca/coeffs"] = stored("pca/coeffs", coeffs)
         record = {}
-        for n in names:
+
+        def write(n):
             q, sc, off = new[n]
             old = g[n]
             chunks, fill = tuple(old.chunks), old.fill_value
@@ -622,18 +623,24 @@ class BTFStore:
                 del g[oname]
             record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {}),
                          **({"offset": oname} if off is not None else {})}
+
+        for n in names:  # derivable arrays later: written only where the derivation does not hold
+            if not (derive and n in DERIVED):
+                write(n)
         storage = {"profile": profile, "codec": f"blosc zstd {level} shuffle", "arrays": record}
         if derive:
-            storage["derived"], storage["derive_errors"] = self._derive_arrays(data, level, normal_smoothing_mm)
+            storage["derived"], storage["derive_errors"] = self._derive_arrays(data, level, normal_smoothing_mm,
+                                                                               write)
             for n in storage["derived"]:
-                record[n] = {"dtype": record[n]["dtype"], "derived": DERIVED[n]}
+                record[n] = {"dtype": str(g[n].dtype), "derived": DERIVED[n]}
         g.attrs["storage"] = storage
         return storage
 
-    def _derive_arrays(self, data: dict, level: int, normal_smoothing_mm: float | None
+    def _derive_arrays(self, data: dict, level: int, normal_smoothing_mm: float | None, write
                        ) -> tuple[list[str], dict[str, float]]:
         """Drop the chunks of every :data:`DERIVED` array that can be derived within tolerance of ``data``
-        (the values before packing); returns (the arrays dropped, the largest error of each tried)."""
+        (the values before packing) and ``write(name)`` the others, in the order they derive from each
+        other; returns (the arrays dropped, the largest error of each tried)."""
         g = self.group
         have = {n for n in DERIVED if n in g}
         radius = normal_smoothing_mm
@@ -690,15 +697,19 @@ class BTFStore:
         dropped, errors = [], {}
         for name in ("samples/dirs", "patches/texel_face", "patches/texel_bary", "patches/texel_position",
                      "patches/texel_normal"):
-            if name not in have or any(n not in g for n in needs[name]) or (ok is None and name != "samples/dirs"):
+            if name not in have:
+                continue
+            if any(n not in g for n in needs[name]) or (ok is None and name != "samples/dirs"):
+                write(name)
                 continue
             self.__dict__.pop("_derived_cache", None)
             try:
                 err = error(name, self._derived(name), data[name])
             except Exception:  # something to derive from is not as documented: keep the array
-                continue
+                err = float("inf")
             errors[name] = round(err, 6)
             if not err <= DERIVE_TOLERANCE[name]:
+                write(name)
                 continue
             old = g[name]
             shape, chunks, dtype, fill = old.shape, old.chunks, old.dtype, old.fill_value
