@@ -14,6 +14,17 @@ the others: a copy packed with ``BTFStore.pack(profile)``, lightdome.stores.btf.
 * object-pixel PSNR of ``lightdome evaluate COPY --scene can --random 12 --size 384 --methods full --json``
   (``summary.{undeformed,deformed}.full.psnr_object``; run in-process here, the same function),
 * the PSNR difference to the first row (the first store as written).
+
+Measured (paper-scale can, paper-72, 1,803 patches; raw object pixels 9.20 MB; 12 requests at 384², seed 0):
+
+    profile   renderer MB  ratio   PSNR und./def. (dB)
+    asis         19.00      0.48   32.81 / 28.67
+    float16       9.16      1.00   32.81 / 28.67
+    q8d           2.09      4.41   32.81 / 28.67
+    q5d           1.19      7.75   32.81 / 28.67
+    q4d           0.96      9.61   32.75 / 28.63
+    q43d          0.87     10.51   32.72 / 28.61
+    q3d           0.81     11.34   32.33 / 28.27
 """
 
 from __future__ import annotations

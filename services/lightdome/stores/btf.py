@@ -695,14 +695,15 @@ class BTFStore:
                  "patches/texel_position": ("patches/texel_face", "mesh/vertices", "mesh/faces"),
                  "patches/texel_normal": ("patches/texel_face", "mesh/vertex_normals")}
         dropped, errors = [], {}
+        self.__dict__.pop("_derived_cache", None)
         for name in ("samples/dirs", "patches/texel_face", "patches/texel_bary", "patches/texel_position",
                      "patches/texel_normal"):
             if name not in have:
                 continue
             if any(n not in g for n in needs[name]) or (ok is None and name != "samples/dirs"):
                 write(name)
+                self.__dict__.pop("_derived_cache", None)  # derived from what was just written
                 continue
-            self.__dict__.pop("_derived_cache", None)
             try:
                 err = error(name, self._derived(name), data[name])
             except Exception:  # something to derive from is not as documented: keep the array
@@ -710,6 +711,7 @@ class BTFStore:
             errors[name] = round(err, 6)
             if not err <= DERIVE_TOLERANCE[name]:
                 write(name)
+                self.__dict__.pop("_derived_cache", None)
                 continue
             old = g[name]
             shape, chunks, dtype, fill = old.shape, old.chunks, old.dtype, old.fill_value
