@@ -39,6 +39,146 @@ QUALITY_ARRAYS = {
 EXCLUSION_KINDS = ("outside", "occluded", "backfacing", "grazing", "shadowed", "saturated")
 
 
+# what a renderer reads of a finished store (lightdome.render.btfdata), by kind, for :meth:`BTFStore.byte_counts`;
+# a quantised array's ``<name>_scale`` companion counts with it
+APPEARANCE_ARRAYS = ("phong/kd", "phong/ks", "phong/p", "phong/diffuse", "phong/lobe", "pca/mean", "pca/basis",
+                     "pca/rank", "pca/coeffs", "samples/dirs", "samples/valid")
+GEOMETRY_ARRAYS = ("mesh/vertices", "mesh/faces", "mesh/face_patch", "mesh/vertex_normals", "patches/texel_face",
+                   "patches/texel_bary", "patches/uv_origin", "patches/uv_axes",
+                   "patches/texel_position", "patches/texel_normal", "patches/texel_inside", "patches/frame",
+                   "patches/centre", "samples/camera_position", "samples/lamp_position")
+SCALE_SUFFIX, OFFSET_SUFFIX = "_scale", "_offset"
+
+# storage of the arrays a renderer reads (:meth:`BTFStore.pack`, docs/stores.md "Storage"): array → (dtype,
+# axes a quantisation scale is computed over (the scale is shared along them), None: a plain cast).
+# "q8": 8-bit with a scale per patch and eigen-texture (basis), per patch and rank (coefficients), per
+# patch and channel (kd, ks, mean); "q16": the same with 16 bits; "float16": a cast. Geometry is float16 in
+# every profile but "float32"; mesh vertices and sample directions stay float32 (they are small).
+_GEOMETRY16 = {n: ("float16", None) for n in ("patches/texel_bary", "patches/texel_position",
+                                               "patches/texel_normal")}
+STORAGE_PROFILES: dict[str, dict[str, tuple]] = {
+    "float32": {n: ("float32", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis", "pca/coeffs")},
+    "float16": {**{n: ("float16", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis",
+                                                   "pca/coeffs")}, **_GEOMETRY16},
+    "q16": {"phong/kd": ("int16", (1, 2)), "phong/ks": ("int16", (1, 2)), "pca/mean": ("int16", (1, 2)),
+            "pca/basis": ("int16", (2, 3, 4)), "pca/coeffs": ("int16", (1,)), **_GEOMETRY16},
+    "q8": {"phong/kd": ("int8", (1, 2)), "phong/ks": ("int8", (1, 2)), "pca/mean": ("int8", (1, 2)),
+           "pca/basis": ("int8", (2, 3, 4)), "pca/coeffs": ("int8", (1,)), **_GEOMETRY16},
+}
+# fewer levels in the same int8 (zstd packs the lower entropy): kd, ks, mean and eigen-textures with 2^(b-1)-1
+# levels each side of zero, coefficients 8-bit
+for _b in (6, 5, 4, 3):
+    STORAGE_PROFILES[f"q{_b}"] = {**STORAGE_PROFILES["q8"], **{
+        n: ("int8", axes, _b) for n, axes in (("phong/kd", (1, 2)), ("phong/ks", (1, 2)), ("pca/mean", (1, 2)),
+                                              ("pca/basis", (2, 3, 4)))}}
+# "q43": kd with 4 bits (q4), ks, mean and eigen-textures with 3 (q3)
+STORAGE_PROFILES["q43"] = {**STORAGE_PROFILES["q3"], "phong/kd": STORAGE_PROFILES["q4"]["phong/kd"]}
+# "a<b>": kd and ks with 2^b levels between each patch and channel's minimum and maximum (uint8 with an
+# ``_offset`` companion: value = a × a_scale + a_offset), eigen-textures and mean as q<b+1>, coefficients 8-bit
+for _b in (5, 4, 3):
+    STORAGE_PROFILES[f"a{_b}"] = {**STORAGE_PROFILES[f"q{_b + 1}" if _b + 1 in (6, 5, 4) else "q4"],
+                                  "phong/kd": ("uint8", (1, 2), _b, "affine"),
+                                  "phong/ks": ("uint8", (1, 2), _b, "affine")}
+ZSTD_LEVEL = 9  # the Blosc/zstd level of packed arrays (byte shuffle)
+
+
+def packed_codec(level: int = ZSTD_LEVEL):
+    """Blosc (a core zarr v3 codec) with zstd and byte shuffle, as :meth:`BTFStore.pack` writes arrays."""
+    from zarr.codecs import BloscCodec
+
+    return BloscCodec(cname="zstd", clevel=level, shuffle="shuffle")
+
+
+def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(q, scale): signed integers of ``dtype`` with ``x ≈ q * scale`` (round to nearest), one scale (float32,
+    size 1 on ``axes``) per slice over ``axes``: max |x| / (2^(bits-1) - 1), 1 where a slice is all zero;
+    ``bits`` defaults to the dtype's."""
+    top = np.iinfo(dtype).max if bits is None else 2 ** (bits - 1) - 1
+    x = np.asarray(x, np.float64)
+    peak = np.max(np.abs(x), axis=axes, keepdims=True) if x.size else np.ones([1] * x.ndim)
+    scale = _scale_dtype(np.where(peak > 0, peak / top, 1.0))
+    q = np.clip(np.rint(x / scale.astype(np.float64)), -top, top).astype(dtype)
+    return q, scale
+
+
+def _scale_dtype(scale: np.ndarray) -> np.ndarray:
+    """Scales as float16 (rounded up, so no value overflows) where float16 holds them to 1e-3, else float32."""
+    s16 = np.nextafter(scale.astype(np.float16), np.float16(np.inf))
+    if np.all(np.isfinite(s16)) and np.all(np.abs(s16.astype(np.float64) / scale - 1) < 2e-3):
+        return s16
+    return scale.astype(np.float32)
+
+
+# arrays a packed store may keep without chunks, derived on reading from the others (docs/stores.md,
+# "Storage"): the array's attribute ``derived`` says from what
+DERIVED = {
+    "patches/texel_face": "the mesh face closest to the texel's grid point (patches/uv_origin, uv_axes), -1 where "
+                          "that closest point is farther than half the patch side |uv_axes[0]| from it",
+    "patches/texel_bary": "closest point of the texel's grid point (patches/uv_origin, uv_axes) in its face "
+                          "patches/texel_face (1/3 each where the face is -1)",
+    "patches/texel_position": "sum_k texel_bary[k] * mesh/vertices[mesh/faces[texel_face]][k] (0 where the face "
+                              "is -1)",
+    "patches/texel_normal": "unit(sum_k texel_bary[k] * mesh/vertex_normals[mesh/faces[texel_face]][k]) (the "
+                            "patch normal where the face is -1)",
+    "samples/dirs": "local angles in patches/frame of the unit vectors from patches/centre to "
+                    "samples/lamp_position[m] (θl, φl) and samples/camera_position[m] (θv, φv)",
+}
+# how close a derived array must come to the stored one for pack to drop its chunks
+# (face: the distance between the texel's points on either face, where they differ; bary: where they do not)
+DERIVE_TOLERANCE = {"patches/texel_face": 0.05, "patches/texel_bary": 1e-3, "patches/texel_position": 0.05,
+                    "patches/texel_normal": 0.2, "samples/dirs": 0.05}  # mm, barycentric, mm, degrees, degrees
+
+
+def grid_points(uv_origin: np.ndarray, uv_axes: np.ndarray, S: int) -> np.ndarray:
+    """(P, S, S, 3) texel grid points: origin + (j+½)/S·axes[0] + (i+½)/S·axes[1]."""
+    f = (np.arange(S) + 0.5) / S
+    o, a = np.asarray(uv_origin, np.float64), np.asarray(uv_axes, np.float64)
+    return (o[:, None, None] + f[None, None, :, None] * a[:, None, None, 0]
+            + f[None, :, None, None] * a[:, None, None, 1])
+
+
+def closest_barycentric(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(N, 3) barycentric coordinates of the closest point to x (N, 3) in the triangles tri (N, 3, 3)."""
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    e0, e1, d = b - a, c - a, x - a
+    d00, d01, d11 = np.sum(e0 * e0, 1), np.sum(e0 * e1, 1), np.sum(e1 * e1, 1)
+    d20, d21 = np.sum(d * e0, 1), np.sum(d * e1, 1)
+    den = d00 * d11 - d01 * d01
+    den = np.where(np.abs(den) > 1e-30, den, 1e-30)
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    out = np.stack([1 - v - w, v, w], 1)
+    outside = (out < 0).any(1)
+    if outside.any():  # the nearest point of the three edges
+        xo, ao, bo, co = x[outside], a[outside], b[outside], c[outside]
+        best_d = np.full(len(xo), np.inf)
+        best = np.zeros((len(xo), 3))
+        for (p, q, i, j) in ((ao, bo, 0, 1), (bo, co, 1, 2), (co, ao, 2, 0)):
+            e = q - p
+            t = np.clip(np.sum((xo - p) * e, 1) / np.maximum(np.sum(e * e, 1), 1e-30), 0, 1)
+            dist = np.sum((p + t[:, None] * e - xo) ** 2, 1)
+            take = dist < best_d
+            bc = np.zeros((len(xo), 3))
+            bc[:, i], bc[:, j] = 1 - t, t
+            best[take], best_d[take] = bc[take], dist[take]
+        out[outside] = best
+    return out
+
+
+def quantise_affine(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q, scale, offset): unsigned integers in [0, 2^bits - 1] with ``x ≈ q * scale + offset``, offset = the
+    minimum and scale = (max - min) / (2^bits - 1) of each slice over ``axes`` (1 where it is constant)."""
+    top = 2 ** bits - 1
+    x = np.asarray(x, np.float64)
+    lo = np.min(x, axis=axes, keepdims=True)
+    hi = np.max(x, axis=axes, keepdims=True)
+    scale = _scale_dtype(np.where(hi > lo, (hi - lo) / top, 1.0))
+    q = np.clip(np.rint((x - lo) / scale.astype(np.float64)), 0, top).astype(dtype)
+    return q, scale, lo.astype(np.float32)
+
+
 class NotABTFStore(ValueError):
     pass
 
@@ -142,8 +282,73 @@ class BTFStore:
         return dict(self.group.attrs)
 
     def _a(self, name: str, sel=Ellipsis) -> np.ndarray:
-        """``name[sel]``; :class:`DamagedStore` naming the array (and chunk) if it cannot be read."""
-        return damage.read(self.group, name, self.url or "BTF store", sel)
+        """``name[sel]``; :class:`DamagedStore` naming the array (and chunk) if it cannot be read. A quantised
+        array (one with a ``<name>_scale`` companion, :meth:`pack`) comes back as float32 values: ``sel`` is
+        then ``...``, an int or a slice along the first axis (P)."""
+        where = self.url or "BTF store"
+        data = damage.read(self.group, name, where, sel)  # DamagedStore first, for any array
+        if name in DERIVED and self.group[name].attrs.get("derived"):
+            return self._derived(name)[sel]
+        scale_name = name + SCALE_SUFFIX
+        if scale_name not in self.group:
+            return data
+        scale = damage.read(self.group, scale_name, where, sel)
+        out = data.astype(np.float32) * scale
+        if name + OFFSET_SUFFIX in self.group:
+            out = out + damage.read(self.group, name + OFFSET_SUFFIX, where, sel)
+        return out.astype(np.float32)
+
+    def _derived(self, name: str) -> np.ndarray:
+        """A :data:`DERIVED` array computed from the arrays it derives from (cached, float32)."""
+        cache = self.__dict__.setdefault("_derived_cache", {})
+        if name in cache:
+            return cache[name]
+        if name == "samples/dirs":
+            from lightdome.core.conventions import local_angles
+
+            frame = np.asarray(self._a("patches/frame"), np.float64)[:, None]  # (P, 1, 3, 3)
+            centre = np.asarray(self._a("patches/centre"), np.float64)[:, None]
+            lamp = np.asarray(self._a("samples/lamp_position"), np.float64).reshape(1, -1, 3)
+            cam = np.asarray(self._a("samples/camera_position"), np.float64).reshape(1, -1, 3)
+            out = np.stack([*local_angles(frame, lamp - centre), *local_angles(frame, cam - centre)], -1)
+        elif name == "patches/texel_face":
+            import open3d as o3d
+
+            axes = np.asarray(self._a("patches/uv_axes"), np.float64)
+            S = self.patch_size
+            grid = grid_points(self._a("patches/uv_origin"), axes, S).reshape(-1, 3).astype(np.float32)
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(o3d.core.Tensor(np.asarray(self._a("mesh/vertices"), np.float32)),
+                                o3d.core.Tensor(np.asarray(self._a("mesh/faces"), np.uint32)))
+            ans = scene.compute_closest_points(o3d.core.Tensor(grid))
+            prim = ans["primitive_ids"].numpy().astype(np.int64)
+            side = np.repeat(np.linalg.norm(axes[:, 0], axis=1), S * S)
+            far = np.linalg.norm(ans["points"].numpy().astype(np.float64) - grid, axis=1) > 0.5 * side
+            cache[name] = np.where(far, -1, prim).astype(np.int32).reshape(-1, S, S)
+            return cache[name]
+        else:
+            face = np.asarray(self._a("patches/texel_face"), np.int64)
+            ok = face >= 0
+            P, S = face.shape[:2]
+            verts = np.asarray(self._a("mesh/vertices"), np.float64)
+            faces = np.asarray(self._a("mesh/faces"), np.int64)
+            bary = (np.asarray(self._a("patches/texel_bary"), np.float64) if name != "patches/texel_bary"
+                    else None)
+            if bary is None:
+                grid = grid_points(self._a("patches/uv_origin"), self._a("patches/uv_axes"), S)
+                bary = np.full((P, S, S, 3), 1 / 3)
+                bary[ok] = closest_barycentric(grid[ok], verts[faces[face[ok]]])
+                out = bary
+            elif name == "patches/texel_position":
+                out = np.zeros((P, S, S, 3))
+                out[ok] = np.einsum("nk,nkj->nj", bary[ok], verts[faces[face[ok]]])
+            else:  # texel_normal
+                vn = np.asarray(self._a("mesh/vertex_normals"), np.float64)
+                out = np.broadcast_to(np.asarray(self._a("patches/frame"), np.float64)[:, None, None, 2],
+                                      (P, S, S, 3)).copy()
+                out[ok] = normalize(np.einsum("nk,nkj->nj", bary[ok], vn[faces[face[ok]]]))
+        cache[name] = out.astype(np.float32)
+        return cache[name]
 
     def has(self, name: str) -> bool:
         return name in self.group
@@ -237,31 +442,31 @@ class BTFStore:
     def basis(self, p: int) -> np.ndarray:
         """(rank_p, S, S, 3) eigen-textures of patch p (float32)."""
         k = int(self.group["pca/rank"][p])
-        return np.asarray(self.group["pca/basis"][p, :k], dtype=np.float32)
+        return np.asarray(self._a("pca/basis", p)[:k], dtype=np.float32)
 
     def coeffs(self, p: int) -> np.ndarray:
-        """(M, rank_p) coefficients of patch p."""
+        """(M, rank_p) coefficients of patch p (float32)."""
         k = int(self.group["pca/rank"][p])
-        return np.asarray(self.group["pca/coeffs"][p, :, :k])
+        return np.asarray(self._a("pca/coeffs", p)[:, :k], dtype=np.float32)
 
     def reconstruct(self, p: int, m: int | np.ndarray) -> np.ndarray:
         """Texture (S,S,3) of patch p under sample m (or (len(m),S,S,3) for an index array), 8-bit units."""
         g = self.group
         k = int(g["pca/rank"][p])
-        kd = np.asarray(g["phong/kd"][p])
-        ks = np.asarray(g["phong/ks"][p])
+        kd = np.asarray(self._a("phong/kd", p), np.float32)
+        ks = np.asarray(self._a("phong/ks", p), np.float32)
         pe = float(g["phong/p"][p])
         diffuse = int(g["phong/diffuse"][p]) if "phong/diffuse" in g else 0
         lobe = int(g["phong/lobe"][p]) if "phong/lobe" in g else 0
-        mean = np.asarray(g["pca/mean"][p], dtype=np.float64)
-        basis = np.asarray(g["pca/basis"][p, :k], dtype=np.float64)
-        dirs = np.asarray(g["samples/dirs"][p, m])
-        coeffs = np.asarray(g["pca/coeffs"][p, m, :k])
+        mean = np.asarray(self._a("pca/mean", p), dtype=np.float64)
+        basis = np.asarray(self._a("pca/basis", p)[:k], dtype=np.float64)
+        dirs = np.asarray(self._a("samples/dirs", p)[m], np.float32)
+        coeffs = np.asarray(self._a("pca/coeffs", p)[m, :k], np.float32)
         terms = None
         if self.attrs.get("phong_normals") == "texel":
             # each texel's own normal and directions to the sample's camera and lamp (docs/stores.md)
-            pos = np.asarray(g["patches/texel_position"][p], np.float64)  # (S, S, 3)
-            nrm = np.asarray(g["patches/texel_normal"][p], np.float64)
+            pos = np.asarray(self._a("patches/texel_position", p), np.float64)  # (S, S, 3)
+            nrm = np.asarray(self._a("patches/texel_normal", p), np.float64)
             cam = np.atleast_2d(np.asarray(g["samples/camera_position"][m], np.float64))
             lamp = np.atleast_2d(np.asarray(g["samples/lamp_position"][m], np.float64))
             terms = texel_phong_factors(pos[None], nrm[None], cam[:, None, None], lamp[:, None, None])
@@ -288,5 +493,257 @@ class BTFStore:
                 total += os.path.getsize(os.path.join(dirpath, f))
         return total
 
+    # ---- bytes: what a renderer needs against what was captured ------------------------------------------
+    def _listing(self) -> dict[str, int]:
+        """key → bytes of every object of the store as stored (chunks after the codecs, zarr.json files),
+        through fsspec for a URL (s3://…, with the usual fsspec configuration) and for a local path."""
+        if self.url:
+            import fsspec
+
+            fs, root = fsspec.core.url_to_fs(self.url)
+            root = root.rstrip("/")
+            found = fs.find(root, detail=True)
+            return {k[len(root):].lstrip("/"): int(v.get("size") or 0) for k, v in found.items()
+                    if v.get("type", "file") == "file"}
+        from zarr.core.sync import sync
+
+        store = self.group.store
+
+        async def sizes():
+            return {k: await store.getsize(k) async for k in store.list()}
+
+        return sync(sizes())
+
+    def object_pixels(self) -> tuple[int, int, str]:
+        """(object pixels summed over the frames, frames, source): the pixels of the capture's images that
+        show the object, from the pipeline's silhouette masks (``silhouettes/masks``, one per captured frame),
+        read frame by frame. Without masks: the observed texels (``samples/texels_seen``) summed over
+        samples, a stand-in (texels are finer than pixels, so it overstates the pixels)."""
+        g = self.group
+        if "silhouettes/masks" in g:
+            arr = g["silhouettes/masks"]
+            n = sum(int(np.count_nonzero(arr[i])) for i in range(arr.shape[0]))
+            return n, int(arr.shape[0]), "silhouettes/masks"
+        seen = np.asarray(g["samples/texels_seen"][...]).astype(np.int64)
+        return int(seen.sum()), int(seen.shape[1]), "samples/texels_seen"
+
+    def byte_counts(self) -> dict:
+        """Honest bytes of the store (docs/stores.md, "Bytes"): every byte a renderer reads to render the
+        object, as stored (compressed chunks and metadata, listed through fsspec), split into
+        ``appearance`` (:data:`APPEARANCE_ARRAYS`), ``geometry`` (:data:`GEOMETRY_ARRAYS`) and ``metadata``
+        (the root ``zarr.json`` with its consolidated metadata and the ``zarr.json`` of those arrays and
+        their groups), their sum ``renderer``; ``other`` = everything else (intermediate results, quality
+        figures), ``total`` = the whole store; ``arrays`` = chunk bytes per array. Against the raw captured
+        pixels of the object: ``raw_object_bytes`` = object pixels over all frames × 3 (8-bit RGB,
+        :meth:`object_pixels`) and ``compression_ratio`` = raw_object_bytes / renderer."""
+        sizes = self._listing()
+        kind_of = {n: "appearance" for n in APPEARANCE_ARRAYS} | {n: "geometry" for n in GEOMETRY_ARRAYS}
+        for n, k in list(kind_of.items()):
+            kind_of[n + SCALE_SUFFIX] = kind_of[n + OFFSET_SUFFIX] = k
+        groups = {n.rsplit("/", 1)[0] for n in kind_of}
+        out = {"appearance": 0, "geometry": 0, "metadata": 0, "other": 0}
+        arrays: dict[str, int] = {}
+        for key, size in sizes.items():
+            if key == "zarr.json" or key.endswith("/zarr.json"):
+                node = key[: -len("zarr.json")].rstrip("/")
+                out["metadata" if node == "" or node in kind_of or node in groups else "other"] += size
+                continue
+            name = key.split("/c/", 1)[0] if "/c/" in key else key.rsplit("/", 1)[0]
+            arrays[name] = arrays.get(name, 0) + size
+            out[kind_of.get(name, "other")] += size
+        renderer = out["appearance"] + out["geometry"] + out["metadata"]
+        pixels, frames, source = self.object_pixels()
+        raw = pixels * 3
+        return {**out, "renderer": renderer, "total": renderer + out["other"],
+                "arrays": dict(sorted(arrays.items(), key=lambda kv: -kv[1])),
+                "object_pixels": pixels, "frames": frames, "pixels_source": source,
+                "raw_object_bytes": raw, "compression_ratio": raw / renderer if renderer else None}
+
+    # ---- packing: quantised, compressed storage of what a renderer reads ---------------------------------
+    def pack(self, profile: str = "q43", level: int = ZSTD_LEVEL, *, derive: bool = True,
+             normal_smoothing_mm: float | None = None) -> dict:
+        """Rewrite the arrays a renderer reads (:data:`APPEARANCE_ARRAYS`, :data:`GEOMETRY_ARRAYS`) in place
+        with the dtypes of ``STORAGE_PROFILES[profile]`` and Blosc/zstd ``level`` with byte shuffle; names,
+        shapes and chunks stay. A quantised array ``a`` is stored as integers with a float32 companion
+        ``a_scale`` (size 1 on the axes it is shared along): value = a × a_scale. The coefficients are first
+        refitted (least squares, per patch) against the eigen-textures as stored, so that a reader's
+        ``coeffs @ basis`` is the nearest to the unpacked store's; then they are stored. Idempotent up to
+        rounding; ``attrs.storage`` records the profile. Returns that record. Needs a writable store.
+
+        ``derive``: the :data:`DERIVED` arrays whose derivation comes within :data:`DERIVE_TOLERANCE` of
+        the stored values keep no chunks (the texel normals from ``mesh/vertex_normals``, written here: the
+        pipeline's smoothed vertex normals, ``normal_smoothing_mm`` or the store's
+        ``provenance.parameters.normal_smoothing_mm``); readers of :meth:`_a` derive them."""
+        spec = STORAGE_PROFILES[profile]
+        g = self.group
+        names = [n for n in APPEARANCE_ARRAYS + GEOMETRY_ARRAYS if n in g]
+        data = {n: self._a(n) for n in names}
+        new: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+        def stored(n, x):  # (stored values, scale or None, offset or None)
+            dtype, axes, *more = spec.get(n, (None, None))
+            if dtype is None:  # not in the profile: as it is (float32 where it was quantised)
+                return x, None, None
+            if axes is None:
+                return x.astype(dtype), None, None
+            if more[1:] == ["affine"]:
+                return quantise_affine(x, dtype, axes, more[0])
+            return (*quantise(x, dtype, axes, *more), None)
+
+        for n in names:
+            new[n] = stored(n, data[n])
+        if "pca/basis" in new and "pca/coeffs" in new and "pca/rank" in g:
+            q, sc, _ = new["pca/basis"]
+            as_read = q.astype(np.float32) * sc if sc is not None else q.astype(np.float32)
+            coeffs = self._refit(data["pca/coeffs"], data["pca/basis"], as_read)
+            new["pca/coeffs"] = stored("pca/coeffs", coeffs)
+        record = {}
+
+        def write(n):
+            q, sc, off = new[n]
+            old = g[n]
+            chunks, fill = tuple(old.chunks), old.fill_value
+            g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=fill,
+                           compressors=packed_codec(level), overwrite=True)
+            g[n][...] = q
+            sname = n + SCALE_SUFFIX
+            if sc is not None:
+                g.create_array(sname, shape=sc.shape, chunks=(min(chunks[0], sc.shape[0]),) + sc.shape[1:],
+                               dtype=sc.dtype,
+                               fill_value=0, compressors=packed_codec(level), overwrite=True)
+                g[sname][...] = sc
+            elif sname in g:
+                del g[sname]
+            oname = n + OFFSET_SUFFIX
+            if off is not None:
+                g.create_array(oname, shape=off.shape, chunks=(min(chunks[0], off.shape[0]),) + off.shape[1:],
+                               dtype="float32",
+                               fill_value=0, compressors=packed_codec(level), overwrite=True)
+                g[oname][...] = off
+            elif oname in g:
+                del g[oname]
+            record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {}),
+                         **({"offset": oname} if off is not None else {})}
+
+        for n in names:  # derivable arrays later: written only where the derivation does not hold
+            if not (derive and n in DERIVED):
+                write(n)
+        storage = {"profile": profile, "codec": f"blosc zstd {level} shuffle", "arrays": record}
+        if derive:
+            storage["derived"], storage["derive_errors"] = self._derive_arrays(data, level, normal_smoothing_mm,
+                                                                               write)
+            for n in storage["derived"]:
+                record[n] = {"dtype": str(g[n].dtype), "derived": DERIVED[n]}
+        g.attrs["storage"] = storage
+        return storage
+
+    def _derive_arrays(self, data: dict, level: int, normal_smoothing_mm: float | None, write
+                       ) -> tuple[list[str], dict[str, float]]:
+        """Drop the chunks of every :data:`DERIVED` array that can be derived within tolerance of ``data``
+        (the values before packing) and ``write(name)`` the others, in the order they derive from each
+        other; returns (the arrays dropped, the largest error of each tried)."""
+        g = self.group
+        have = {n for n in DERIVED if n in g}
+        radius = normal_smoothing_mm
+        if radius is None:
+            radius = (self.provenance.get("parameters") or {}).get("normal_smoothing_mm")
+        if "patches/texel_normal" in have and radius is not None:
+            from lightdome.core.patches import smoothed_vertex_normals
+
+            vn = smoothed_vertex_normals(np.asarray(self._a("mesh/vertices"), np.float64),
+                                         np.asarray(self._a("mesh/faces")), float(radius))
+            g.create_array("mesh/vertex_normals", shape=vn.shape, chunks=vn.shape, dtype="float16",
+                           compressors=packed_codec(level), overwrite=True)
+            g["mesh/vertex_normals"][...] = vn.astype(np.float16)
+        face0 = np.asarray(g["patches/texel_face"][...]) if "patches/texel_face" in g else None
+        ok = face0 >= 0 if face0 is not None else None
+
+        def unit(a):  # θ, φ (degrees) pairs → unit vectors
+            t, p = np.radians(a[..., 0::2]), np.radians(a[..., 1::2])
+            return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1)
+
+        def error(name, new, old):
+            new, old = np.asarray(new, np.float64), np.asarray(old, np.float64)
+            if name == "samples/dirs":
+                return float(np.degrees(np.arccos(np.clip(np.sum(unit(new) * unit(old), -1), -1, 1))).max())
+            if name == "patches/texel_face":  # the same texels on the surface, each on the same point
+                if not np.array_equal(new >= 0, ok):
+                    return float("inf")
+                verts = np.asarray(self._a("mesh/vertices"), np.float64)
+                faces = np.asarray(self._a("mesh/faces"), np.int64)
+                differ = ok & (new != old)
+                if not differ.any():
+                    return 0.0
+                grid = grid_points(self._a("patches/uv_origin"), self._a("patches/uv_axes"), self.patch_size)
+                x = grid[differ]
+                pts = []
+                for f in (new[differ].astype(np.int64), old[differ].astype(np.int64)):
+                    tri = verts[faces[f]]
+                    pts.append(np.einsum("nk,nkj->nj", closest_barycentric(x, tri), tri))
+                return float(np.linalg.norm(pts[0] - pts[1], axis=1).max())
+            sel = ok
+            if name == "patches/texel_bary":  # the same face: the same barycentrics
+                sel = ok & (np.asarray(self._a("patches/texel_face")) == face0)
+            new, old = new[sel], old[sel]
+            if name == "patches/texel_normal":
+                return float(np.degrees(np.arccos(np.clip(np.sum(new * old, -1), -1, 1))).max())
+            return float(np.abs(new - old).max())
+
+        needs = {"patches/texel_face": ("patches/uv_origin", "patches/uv_axes", "mesh/vertices", "mesh/faces"),
+                 "samples/dirs": ("patches/frame", "patches/centre", "samples/lamp_position",
+                                  "samples/camera_position"),
+                 "patches/texel_bary": ("patches/uv_origin", "patches/uv_axes", "patches/texel_face"),
+                 "patches/texel_position": ("patches/texel_face", "mesh/vertices", "mesh/faces"),
+                 "patches/texel_normal": ("patches/texel_face", "mesh/vertex_normals")}
+        dropped, errors = [], {}
+        self.__dict__.pop("_derived_cache", None)
+        for name in ("samples/dirs", "patches/texel_face", "patches/texel_bary", "patches/texel_position",
+                     "patches/texel_normal"):
+            if name not in have:
+                continue
+            if any(n not in g for n in needs[name]) or (ok is None and name != "samples/dirs"):
+                write(name)
+                self.__dict__.pop("_derived_cache", None)  # derived from what was just written
+                continue
+            try:
+                err = error(name, self._derived(name), data[name])
+            except Exception:  # something to derive from is not as documented: keep the array
+                err = float("inf")
+            errors[name] = round(err, 6)
+            if not err <= DERIVE_TOLERANCE[name]:
+                write(name)
+                self.__dict__.pop("_derived_cache", None)
+                continue
+            old = g[name]
+            shape, chunks, dtype, fill = old.shape, old.chunks, old.dtype, old.fill_value
+            g.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill,
+                           compressors=packed_codec(level), overwrite=True)  # no chunks: all derived
+            g[name].attrs["derived"] = DERIVED[name]
+            dropped.append(name)
+        self.__dict__.pop("_derived_cache", None)
+        return dropped, errors
+
+    def _refit(self, coeffs: np.ndarray, basis: np.ndarray, stored: np.ndarray) -> np.ndarray:
+        """(P, M, K) coefficients c' minimising ‖c'·stored − c·basis‖ per patch and sample (rows beyond each
+        patch's rank stay zero)."""
+        P, K = basis.shape[:2]
+        rank = np.asarray(self.group["pca/rank"][...]).astype(np.int64)
+        out = np.zeros(coeffs.shape, np.float32)
+        step = max(1, self.block_size if "block_size" in self.group.attrs else 64)
+        for a in range(0, P, step):
+            sl = slice(a, min(a + step, P))
+            b = basis[sl].reshape(-1, K, basis[0, 0].size).astype(np.float64)
+            s = stored[sl].reshape(b.shape).astype(np.float64)
+            keep = np.arange(K)[None, :] < rank[sl, None]  # (p, K)
+            b, s = b * keep[..., None], s * keep[..., None]
+            A = np.einsum("pkt,pjt->pkj", b, s)  # basis · storedᵀ
+            G = np.einsum("pkt,pjt->pkj", s, s) + np.einsum("pk,kj->pkj", ~keep, np.eye(K))
+            T = np.linalg.solve(G, np.swapaxes(A, 1, 2))  # G⁻¹ Aᵀ, so c' = c A G⁻¹ = c Tᵀ
+            out[sl] = np.einsum("pmk,pjk->pmj", coeffs[sl].astype(np.float64), T) * keep[:, None, :]
+        return out
+
     def consolidate(self) -> None:
-        zarr.consolidate_metadata(self.group.store)
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # zarr warns that consolidated metadata is not in the v3 spec yet
+            zarr.consolidate_metadata(self.group.store)
