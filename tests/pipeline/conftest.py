@@ -27,13 +27,14 @@ SMALL = {"n_patches": 48, "block_size": 12, "voxel_resolution": 48}
 
 @pytest.fixture(scope="session")
 def inline_store(synth_capture, tmp_path_factory) -> str:
-    """The BTF store of an in-process run on the synthetic capture (shared by the stage tests)."""
+    """The BTF store of an in-process run on the synthetic capture (shared by the stage tests), unpacked
+    (``pack: false``): the stage tests read the fitted float32 arrays as the stages wrote them."""
     from lightdome.models.jobs import JobRequest, PipelineParams
     from lightdome.pipeline import stages
 
     out = str(tmp_path_factory.mktemp("btf") / "inline.zarr")
     spec = JobRequest(capture=synth_capture["capture"], scan=synth_capture["scan"], out=out,
-                      params=PipelineParams(**SMALL)).model_dump()
+                      params=PipelineParams(**SMALL, pack=False)).model_dump()
     stages.run_inline(spec)
     return out
 

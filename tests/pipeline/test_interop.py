@@ -8,6 +8,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 from lightdome.stores.btf import BTFStore
 
@@ -64,7 +65,61 @@ SCRIPT = textwrap.dedent('''
 ''')
 
 
+@pytest.fixture(scope="module")
+def packed_store(synth_capture, tmp_path_factory) -> str:
+    """The shared synthetic capture processed with the defaults: the store comes out packed."""
+    from lightdome.models.jobs import JobRequest, PipelineParams
+    from lightdome.pipeline import stages
+
+    from .conftest import SMALL
+
+    out = str(tmp_path_factory.mktemp("packed") / "packed.zarr")
+    spec = JobRequest(capture=synth_capture["capture"], scan=synth_capture["scan"], out=out,
+                      params=PipelineParams(**SMALL)).model_dump()
+    stages.run_inline(spec)
+    return out
+
+
+PACKED_SCRIPT = textwrap.dedent('''
+    import json, sys
+    import numpy as np
+    import zarr
+    assert "lightdome" not in sys.modules
+    url, p = sys.argv[1], int(sys.argv[2])
+    g = zarr.open_group(url, mode="r")
+
+    def value(name):  # docs/stores.md "Storage": stored integers × <name>_scale (+ <name>_offset)
+        a = g[name][p].astype(float)
+        if name + "_scale" in g:
+            sc = g[name + "_scale"]
+            a = a * sc[p if sc.shape[0] > 1 else 0]
+        if name + "_offset" in g:
+            off = g[name + "_offset"]
+            a = a + off[p if off.shape[0] > 1 else 0]
+        return a
+
+    print(json.dumps({n: value(n).tolist() for n in ("phong/kd", "phong/ks", "pca/mean")}))
+''')
+
+
+def test_plain_zarr_reader_decodes_a_packed_store(packed_store, tmp_path):
+    """The default store is packed (int8 with per-patch scales): a plain reader decodes it as documented."""
+    inline_store = packed_store
+    st = BTFStore.open(inline_store)
+    assert st.attrs["storage"]["profile"]
+    script = tmp_path / "packed_reader.py"
+    script.write_text(PACKED_SCRIPT)
+    p = int(np.argmax(st.valid.sum(1)))
+    out = subprocess.run([sys.executable, "-I", str(script), inline_store, str(p)], capture_output=True,
+                         text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    for name, theirs in res.items():
+        np.testing.assert_allclose(np.asarray(theirs), st._a(name)[p], rtol=1e-5, atol=1e-4)
+
+
 def test_plain_zarr_reader_reconstructs_like_lightdome(inline_store, tmp_path):
+    """The unpacked layout (``pack: false``) needs nothing but zarr and the documented formula."""
     script = tmp_path / "reader.py"
     script.write_text(SCRIPT)
     st = BTFStore.open(inline_store)

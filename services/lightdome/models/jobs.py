@@ -59,6 +59,11 @@ class PipelineParams(BaseModel):
         3.0, ge=0, le=50, description="texel normals: vertex normals diffused over the mesh to about this "
                                       "radius, past the scan's noise (0: none). 3 mm is best of 0/3/5 on the "
                                       "simulated can and can-ggx (+1.3 / +0.2 dB undeformed; docs/pipeline.md)")
+    pack: bool = Field(
+        True, description="store what a renderer reads quantised and compressed (int8 with per-patch scales, "
+                          "zstd; geometry that can be derived from the mesh is not stored): about 10:1 against "
+                          "the object's captured pixels at paper scale, within 0.1 dB (docs/stores.md); false: "
+                          "float32 arrays as fitted")
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
     lobes: list[Literal["phong", "aniso"]] = Field(
         default_factory=lambda: ["phong", "aniso"], min_length=1, max_length=2,

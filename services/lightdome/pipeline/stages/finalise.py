@@ -44,9 +44,7 @@ def quality_report(store: BTFStore) -> dict:
     def mean(a):
         return float(a[used].mean()) if used.any() else 0.0
 
-    seen = int(np.asarray(g["samples/texels_seen"][...]).astype(np.int64).sum())
-    raw_bytes = seen * 3  # 8-bit RGB of every observed texel
-    data_bytes = stored_bytes(store.url)
+    counts = store.byte_counts()  # every byte a renderer reads against the object's captured pixels
     excl = np.asarray(g["samples/excluded"][...]).sum(0)
     al = st.get("align", {})
     alignment = {k: al[k] for k in ("rotation_error_deg", "translation_error_mm", "axis_error_deg",
@@ -66,8 +64,9 @@ def quality_report(store: BTFStore) -> dict:
     return {
         "images_per_patch": {"fit": 2.0, "pca": mean(rank), "total": 2.0 + mean(rank),
                              "no_clamp": 2.0 + mean(rnc), "pca_only": mean(rpo)},
-        "compression_ratio": float(raw_bytes / data_bytes) if data_bytes else None,
-        "raw_observed_bytes": raw_bytes, "store_data_bytes": data_bytes,
+        "compression_ratio": counts["compression_ratio"], "raw_object_bytes": counts["raw_object_bytes"],
+        "store_data_bytes": counts["renderer"],
+        "store_bytes": {k: counts[k] for k in ("appearance", "geometry", "metadata", "other", "total")},
         "rms_error": float(rms[used].mean()) if used.any() else None,
         "fit_psnr_object_db": fit_psnr,
         "phong_rms": mean(np.asarray(g["quality/phong_rms"][...])),
@@ -97,6 +96,12 @@ def finalise(spec: dict | StageContext, progress: Progress = _noop, extra_proven
     if done is not None:  # a redelivered finalise: this job's store is already in place
         return done
     store = open_out(ctx)
+    if ctx.params.pack and "storage" not in store.attrs:  # (a redelivered finalise finds it packed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # zarr: consolidated metadata is not in the v3 spec yet
+            store.pack(normal_smoothing_mm=ctx.params.normal_smoothing_mm)
+            store.consolidate()
+        store = BTFStore.open(store.url, "r+")
     rep = quality_report(store)
     rep["timings_s"]["total"] = round(sum(v for k, v in rep["timings_s"].items() if v and k != "total"), 4)
     store.update_attrs(quality=rep, status="success", provenance={
