@@ -246,3 +246,33 @@ def test_each_patch_keeps_the_specular_lobe_its_observations_follow():
     assert across == pytest.approx(hz ** (btf.ANISO_RATIO * 16.0)) and along == pytest.approx(hz ** 16.0)
     with pytest.raises(ValueError):
         btf.compress_block(Y, W, valid, dirs, lobes=("ward",))
+
+
+def test_the_fit_recovers_a_ggx_lobe_and_its_width():
+    """Patches rendered with a GGX lobe (without and with Schlick's Fresnel) come out with that lobe and
+    its α, and ks; a Phong patch stays Phong; without "ggx" a Phong lobe cannot follow GGX's peak and tails."""
+    rng = np.random.default_rng(3)
+    B, M, T, C = 3, 80, 6, 3
+    dirs = np.stack([_dirs(M, rng) for _ in range(B)])
+    kd = rng.uniform(50, 150, (B, T, C))
+    ks = rng.uniform(60, 120, (B, T, C))
+    ggx, schlick = btf.LOBES.index("ggx"), btf.LOBES.index("ggx_schlick")
+    truth = [(ggx, 0.15), (schlick, 0.3), (0, 8.0)]  # (lobe, α or p)
+    Y = np.stack([btf.phong_eval(kd[b], ks[b], p, dirs[b], lobe=lobe) for b, (lobe, p) in enumerate(truth)])
+    Y += rng.normal(0, 0.5, Y.shape)
+    W, valid = np.ones((B, M, T), bool), np.ones((B, M), bool)
+    got = btf.compress_block(Y, W, valid, dirs, max_rank=4, lobes=("phong", "aniso", "ggx"))
+    assert [(pc.lobe, pc.p) for pc in got] == truth
+    for b, pc in enumerate(got):
+        np.testing.assert_allclose(pc.ks, ks[b], atol=2.0)
+        rec = btf.reconstruct(pc.kd, pc.ks, pc.p, dirs[b], pc.basis, pc.coeffs, lobe=pc.lobe)
+        assert np.sqrt(np.mean((rec - Y[b]) ** 2)) < 1.0
+    without = btf.compress_block(Y, W, valid, dirs, max_rank=4, lobes=("phong", "aniso"))
+    assert without[0].phong_rms > 4 * got[0].phong_rms and without[1].phong_rms > 4 * got[1].phong_rms
+    # the lobe: 1 at n.l = n.v = n.h = 1, narrower for a smaller α; Schlick's Fresnel grows towards grazing
+    assert btf.ggx_lobe(1.0, 1.0, 1.0, 0.2, ggx) == pytest.approx(1.0)
+    assert btf.ggx_lobe(1.0, 1.0, 1.0, 0.2, schlick) == pytest.approx(1.0)
+    nh = np.cos(np.deg2rad(10.0))
+    assert btf.ggx_lobe(nh, 0.9, 0.9, 0.1, ggx) < btf.ggx_lobe(nh, 0.9, 0.9, 0.3, ggx)
+    assert btf.ggx_lobe(1.0, 0.2, 0.2, 0.2, schlick) > 2 * btf.ggx_lobe(1.0, 0.2, 0.2, 0.2, ggx)
+    assert btf.ggx_lobe(0.9, -0.1, 0.5, 0.2, ggx) == 0.0  # lamp below the horizon

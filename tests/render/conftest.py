@@ -71,7 +71,7 @@ def rasterizer():
 
 @pytest.fixture(scope="session")
 def cyl_lobes(tmp_path_factory):
-    """The cylinder of ``cyl`` (patch Phong, Lambert), its patches on each of the three specular lobes."""
+    """The cylinder of ``cyl`` (patch Phong, Lambert), its patches on each of the five specular lobes."""
     from lightdome.render.btfdata import load_btf
 
     from .synth import write_store

@@ -14,6 +14,7 @@ from lightdome.core import interp, shading
 from lightdome.core.btf import (
     anisotropic_lobe,
     coupled_diffuse,
+    ggx_lobe,
     half_vector_terms,
     phong_factors_from_cosines,
 )
@@ -150,6 +151,9 @@ def _reference_shade(args) -> np.ndarray:
             hv = half_vector_terms(l, v, tn, t_ref[code])
             for li in (1, 2):
                 sp = np.where(lobe[patch] == li, anisotropic_lobe(*hv, p_exp[patch], li), sp)
+            nl0 = np.maximum(np.sum(tn * l, 1), 0.0)
+            for li in (3, 4):  # GGX, without and with Schlick's Fresnel
+                sp = np.where(lobe[patch] == li, ggx_lobe(hv[0], nl0, nv, p_exp[patch], li), sp)
         else:
             nl, sp = nl_patch[code, k], spec_patch[code, k]
         val = nl[:, None] * kd + sp[:, None] * ks + fade[code, k][:, None] * resid
@@ -171,9 +175,10 @@ def test_shade_pixels_matches_the_numpy_reference(monkeypatch, request, rasteriz
     ref = _reference_shade(args)
     assert np.abs(ref).max() > 0.05  # the scene is lit
     assert args[17].shape[2] > 0  # and the residual is part of it
-    if store == "cyl_texel_coupled":  # both diffuse models and all three lobes are among the shaded patches
+    if store == "cyl_texel_coupled":  # both diffuse models and all five lobes are among the shaded patches
         assert set(np.unique(args[13][args[2]])) == {0, 1}
-        assert set(np.unique(args[14][args[2]])) == {0, 1, 2}
+        lobes = set(np.unique(args[14][args[2]]).tolist())
+        assert lobes == {0, 1, 2, 3, 4} if camera is OUTSIDE else {0, 1, 2, 3} <= lobes  # inside: fewer patches
     np.testing.assert_allclose(got, ref, atol=2e-5, rtol=1e-4)
 
 
@@ -199,7 +204,7 @@ def test_shepard_coefficients_match_core_interp():
 
 def test_patch_phong_specular_factors_follow_the_lobe_of_each_patch(monkeypatch, rasterizer, cyl, cyl_lobes):
     """Patch Phong (the engine, not the kernel, computes the per-patch factors): a patch on an anisotropic
-    lobe gets core.btf.anisotropic_lobe of the half vector in its frame; Phong patches get max(r·v, 0)^p,
+    lobe gets core.btf.anisotropic_lobe of the half vector in its frame, a GGX one core.btf.ggx_lobe; Phong patches get max(r·v, 0)^p,
     the same as in a store without lobes."""
     from lightdome.core import btf as btfmath
 
@@ -207,7 +212,7 @@ def test_patch_phong_specular_factors_follow_the_lobe_of_each_patch(monkeypatch,
     base = _captured(monkeypatch, "shade_pixels", cyl, req, rasterizer)
     args = _captured(monkeypatch, "shade_pixels", cyl_lobes, req, rasterizer)
     patch, code, spec, lobe = args[2], args[3], args[20], args[14]
-    assert set(np.unique(lobe[patch])) == {0, 1, 2}
+    assert set(np.unique(lobe[patch])) == {0, 1, 2, 3, 4}
     cam = np.asarray(req.camera.position, float)
     for n in np.unique(code, return_index=True)[1]:  # one pixel per (patch, side)
         p, c = patch[n], code[n]
@@ -221,6 +226,9 @@ def test_patch_phong_specular_factors_follow_the_lobe_of_each_patch(monkeypatch,
             h = normalize(l_loc + v_loc)
             if lobe[p] == 0:
                 assert spec[c, k] == pytest.approx(base[20][c, k], abs=1e-12)
+            elif lobe[p] >= 3:
+                want = btfmath.ggx_lobe(h[2], l_loc[2], v_loc[2], cyl_lobes.p_exp[p], int(lobe[p]))
+                assert spec[c, k] == pytest.approx(float(want), rel=1e-9, abs=1e-12)
             else:
                 want = btfmath.anisotropic_lobe(h[2], h[0], h[1], cyl_lobes.p_exp[p], int(lobe[p]))
                 assert spec[c, k] == pytest.approx(float(want), rel=1e-9, abs=1e-12)

@@ -56,14 +56,21 @@ def coupled_diffuse(nl, nv) -> np.ndarray:
 
 # specular lobes a patch may be fitted with (phong/lobe): Phong's max(r·v, 0)^p, or an anisotropic half-vector
 # lobe max(n·h, 0)^e(h), e = (p_t·h_t² + p_b·h_b²)/(h_t² + h_b²), sharp across one of the patch's tangent
-# axes: "aniso_t" p_t = ANISO_RATIO·p, p_b = p; "aniso_b" the other way round
-LOBES = ("phong", "aniso_t", "aniso_b")
+# axes: "aniso_t" p_t = ANISO_RATIO·p, p_b = p; "aniso_b" the other way round,
+# lobe; or a microfacet GGX lobe (Trowbridge-Reitz D with Smith's G, width alpha in phong/p) without ("ggx") or
+# with ("ggx_schlick") Schlick's Fresnel for a dielectric coat (F0 = GGX_F0)
+LOBES = ("phong", "aniso_t", "aniso_b", "ggx", "ggx_schlick")
 ANISO_RATIO = 4.0
 DEFAULT_ANISO_EXPONENTS = (4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
+GGX_F0 = 0.04
+DEFAULT_GGX_ALPHAS = (0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.45, 0.7)
 LOBE_FORMULA = ("aniso_t/aniso_b: S = max(n.h, 0)^e, h = unit(l + v), e = (p_t*h_t^2 + p_b*h_b^2)/(h_t^2 + h_b^2) "
                 "((p_t + p_b)/2 where h_t = h_b = 0), h_t, h_b the components of h along t' = unit(t - (t.n) n) "
                 "(t = row 0 of patches/frame) and b' = n x t'; aniso_t: p_t = 4 p, p_b = p; aniso_b: p_t = p, "
-                "p_b = 4 p (p = phong/p)")
+                "p_b = 4 p (p = phong/p); ggx/ggx_schlick: S = (a^2/((n.h)^2 (a^2 - 1) + 1))^2 * G1(n.l) * G1(n.v) "
+                "/ n.v * F, a = phong/p, G1(x) = 2x/(x + sqrt(a^2 + (1 - a^2) x^2)), F = 1 (ggx) or "
+                "1 + (1/0.04 - 1)(1 - l.h)^5 (ggx_schlick), l.h = (n.l + n.v)/(2 n.h); S = 0 unless n.l, n.v, "
+                "n.h > 0 (S = 1 at n.l = n.v = n.h = 1)")
 
 
 def anisotropic_lobe(hz, ht, hb, p, lobe: int) -> np.ndarray:
@@ -86,6 +93,32 @@ def anisotropic_lobe(hz, ht, hb, p, lobe: int) -> np.ndarray:
         return np.where(hz > 0, np.exp(e * np.log(np.maximum(hz, 1e-300))), 0.0)
 
 
+def ggx_lobe(nh, nl, nv, alpha, lobe: int) -> np.ndarray:
+    """The microfacet lobe ``lobe`` (3 ggx, 4 ggx_schlick; :data:`LOBES`) of width ``alpha`` from n·h, n·l
+    and n·v (docs/stores.md): the GGX (Trowbridge–Reitz) distribution D with Smith's separable shadowing
+    G = G1(n·l)·G1(n·v), as radiance under unit irradiance, D·G·F/(4 n·l n·v)·n·l, normalised to 1 at
+    n·l = n·v = n·h = 1 (so ks is the mirror-direction value, as for Phong); F = 1 for "ggx" (metals: the
+    colour of F0 is in ks), Schlick's F/F0 with F0 = :data:`GGX_F0` (a dielectric coat) for
+    "ggx_schlick", with l·h = (n·l + n·v)/(2 n·h) (h = (l + v)/|l + v|).
+
+    Rough plastic and rough metal highlights (Mitsuba's roughplastic / roughconductor) have GGX's long
+    tails: a Phong lobe fitted to the samples is too broad at the peak and too dim beyond it.
+    """
+    nh = np.asarray(nh, np.float64)
+    nl = np.asarray(nl, np.float64)
+    nv = np.asarray(nv, np.float64)
+    a2 = np.asarray(alpha, np.float64) ** 2
+    ok = (nh > 0) & (nl > 0) & (nv > 0)
+    d = a2 / (nh * nh * (a2 - 1.0) + 1.0)
+    x, y = np.maximum(nl, 1e-12), np.maximum(nv, 1e-12)
+    g = (2.0 * x / (x + np.sqrt(a2 + (1.0 - a2) * x * x))) * (2.0 / (y + np.sqrt(a2 + (1.0 - a2) * y * y)))
+    s = d * d * g
+    if LOBES[int(lobe)] == "ggx_schlick":
+        lh = np.clip((nl + nv) / (2.0 * np.maximum(nh, 1e-12)), 0.0, 1.0)
+        s = s * (1.0 + (1.0 / GGX_F0 - 1.0) * (1.0 - lh) ** 5)
+    return np.where(ok, s, 0.0)
+
+
 def half_vector_terms(l, v, n, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: E741
     """(n·h, h·t', h·b') for unit light and view vectors ``l``, ``v``, unit normals ``n`` and a tangent
     reference ``t`` (…, 3) (the patch frame's t): t' = unit(t − (t·n) n), b' = n × t'."""
@@ -98,13 +131,17 @@ def half_vector_terms(l, v, n, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]: 
     return dot(n, h), dot(tp, h), dot(bp, h)
 
 
-def specular_term(lobe: int, p: float, rv, hv=None) -> np.ndarray:
-    """The regressor of ks: max(r·v, 0)^p (lobe 0) or :func:`anisotropic_lobe` from ``hv`` = (n·h, h_t,
-    h_b)."""
+def specular_term(lobe: int, p: float, rv, hv=None, nl=None, nv=None) -> np.ndarray:
+    """The regressor of ks: max(r·v, 0)^p (lobe 0), :func:`anisotropic_lobe` from ``hv`` = (n·h, h_t,
+    h_b) or :func:`ggx_lobe` from n·h = ``hv[0]``, ``nl`` and ``nv``."""
     if LOBES[int(lobe)] == "phong":
         return np.asarray(rv, np.float64) ** p
     if hv is None:
-        raise ValueError("an anisotropic lobe needs the half-vector terms (n·h, h_t, h_b)")
+        raise ValueError("a half-vector lobe needs the half-vector terms (n·h, h_t, h_b)")
+    if LOBES[int(lobe)].startswith("ggx"):
+        if nl is None or nv is None:
+            raise ValueError("a GGX lobe needs n·l and n·v")
+        return ggx_lobe(hv[0], nl, nv, p, lobe)
     return anisotropic_lobe(*hv, p, lobe)
 
 
@@ -172,13 +209,14 @@ def phong_eval(kd: np.ndarray, ks: np.ndarray, p: float, dirs: np.ndarray,
     anisotropic lobe n·h, h_t, h_b; see :func:`fit_phong`); ``diffuse`` indexes :data:`DIFFUSE_MODELS`,
     ``lobe`` :data:`LOBES`."""
     if terms is not None:
-        nl, rv = terms[0], terms[1]
-        nl = _with_diffuse(nl, terms[2] if len(terms) > 2 else None, diffuse)
-        sp = specular_term(lobe, p, rv, terms[3:6] if len(terms) >= 6 else None)
+        nl0, rv = terms[0], terms[1]
+        nv = terms[2] if len(terms) > 2 else None
+        nl = _with_diffuse(nl0, nv, diffuse)
+        sp = specular_term(lobe, p, rv, terms[3:6] if len(terms) >= 6 else None, nl0, nv)
         return nl[..., None] * kd[None] + sp[..., None] * ks[None]
-    nl, rv = phong_terms(dirs)
-    nl = _with_diffuse(nl, view_cosines(dirs), diffuse)
-    sp = specular_term(lobe, p, rv, _local_half_vector(dirs))
+    nl0, rv = phong_terms(dirs)
+    nl = _with_diffuse(nl0, view_cosines(dirs), diffuse)
+    sp = specular_term(lobe, p, rv, _local_half_vector(dirs), nl0, view_cosines(dirs))
     return nl[:, None, None] * kd[None] + sp[:, None, None] * ks[None]
 
 
@@ -452,7 +490,7 @@ def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                    measure: str = "energy", terms: tuple[np.ndarray, np.ndarray] | None = None,
                    ks_per: str = "texel", refit_outliers: bool = True,
                    diffuse: tuple[str, ...] = ("lambert",), lobes: tuple[str, ...] = ("phong",),
-                   aniso_exponents=DEFAULT_ANISO_EXPONENTS) -> PatchCompression:
+                   aniso_exponents=DEFAULT_ANISO_EXPONENTS, ggx_alphas=DEFAULT_GGX_ALPHAS) -> PatchCompression:
     """Phong fit, clamp and PCA of one patch; also the ranks without clamping and with PCA alone.
 
     ``Y`` (M, T, C), ``W`` (M, T) texel observed, ``valid`` (M,) the sample counts for this patch,
@@ -464,7 +502,7 @@ def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                           exponents=exponents, measure=measure,
                           terms=None if terms is None else tuple(t[None] for t in terms), ks_per=ks_per,
                           refit_outliers=refit_outliers, diffuse=diffuse, lobes=lobes,
-                          aniso_exponents=aniso_exponents)[0]
+                          aniso_exponents=aniso_exponents, ggx_alphas=ggx_alphas)[0]
 
 
 def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.ndarray, *,
@@ -473,7 +511,7 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                    measure: str = "energy", terms: tuple[np.ndarray, np.ndarray] | None = None,
                    ks_per: str = "texel", refit_outliers: bool = True,
                    diffuse: tuple[str, ...] = ("lambert",), lobes: tuple[str, ...] = ("phong",),
-                   aniso_exponents=DEFAULT_ANISO_EXPONENTS) -> list[PatchCompression]:
+                   aniso_exponents=DEFAULT_ANISO_EXPONENTS, ggx_alphas=DEFAULT_GGX_ALPHAS) -> list[PatchCompression]:
     """:func:`compress_patch` for B patches: ``Y`` (B, M, T, C), ``W`` (B, M, T), ``valid`` (B, M),
     ``dirs`` (B, M, 4), ``terms`` (B, M, T) each (nl, rv and, for the coupled diffuse, nv). The Phong fits
     run on the whole block at once; the PCA per patch. Patches without a valid sample get an empty
@@ -483,7 +521,9 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     whose best exponent gives the smaller squared error, the first on a tie (so ("lambert",) is plain
     Phong, the paper's model). ``lobes``: "phong" (always) and, with "aniso", the two anisotropic
     half-vector lobes of :data:`LOBES` at each of ``aniso_exponents``, tried with the patch's diffuse
-    model; they need the half-vector terms, ``terms`` = (nl, rv, nv, n·h, h_t, h_b), or ``dirs``."""
+    model; they need the half-vector terms, ``terms`` = (nl, rv, nv, n·h, h_t, h_b), or ``dirs``; with
+    "ggx", the microfacet lobes "ggx" and "ggx_schlick" (:func:`ggx_lobe`) at each of ``ggx_alphas``
+    likewise (from n·l, n·v and n·h)."""
     Y = np.asarray(Y)
     B, M, T, C = Y.shape
     valid = np.asarray(valid, dtype=bool)
@@ -519,23 +559,31 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
         nlt = np.where((model == mi)[:, None, None], regressors[mi], nlt)
     lobe = np.zeros(B, np.int64)
     spec = rvt ** p[:, None, None]  # (B, T, M) each patch's specular regressor
-    bad = set(lobes) - {"phong", "aniso"}
+    bad = set(lobes) - {"phong", "aniso", "ggx"}
     if bad:
-        raise ValueError(f"lobes must be 'phong' and/or 'aniso', not {sorted(bad)}")
-    if "aniso" in lobes:
+        raise ValueError(f"lobes must be among 'phong', 'aniso' and 'ggx', not {sorted(bad)}")
+    candidates = []  # (lobe index, width parameter, regressor function)
+    if "aniso" in lobes or "ggx" in lobes:
         hv = _half_vector_factors(dirs, terms, T)
-        for li in (1, 2):
-            for pa in aniso_exponents:
-                S = anisotropic_lobe(*hv, float(pa), li)
-                kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, Wt, nlt, S, (1.0,), ks_per=ks_per)
-                better = sse_m < best_sse - 1e-9 * np.maximum(best_sse, 1.0)
-                if not better.any():
-                    continue
-                kd = np.where(better[:, None, None], kd_m, kd)
-                ks = np.where(better[:, None, None], ks_m, ks)
-                p, best_sse = np.where(better, float(pa), p), np.where(better, sse_m, best_sse)
-                lobe = np.where(better, li, lobe)
-                spec = np.where(better[:, None, None], S, spec)
+    if "aniso" in lobes:
+        candidates += [(li, float(pa), lambda li=li, pa=pa: anisotropic_lobe(*hv, float(pa), li))
+                       for li in (1, 2) for pa in aniso_exponents]
+    if "ggx" in lobes:
+        if nvt is None:
+            raise ValueError("a GGX lobe needs terms = (nl, rv, nv, n·h, h_t, h_b)")
+        candidates += [(li, float(a), lambda li=li, a=a: ggx_lobe(hv[0], nl_lambert, nvt, float(a), li))
+                       for li in (LOBES.index("ggx"), LOBES.index("ggx_schlick")) for a in ggx_alphas]
+    for li, pa, regressor in candidates:
+        S = regressor()
+        kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, Wt, nlt, S, (1.0,), ks_per=ks_per)
+        better = sse_m < best_sse - 1e-9 * np.maximum(best_sse, 1.0)
+        if not better.any():
+            continue
+        kd = np.where(better[:, None, None], kd_m, kd)
+        ks = np.where(better[:, None, None], ks_m, ks)
+        p, best_sse = np.where(better, float(pa), p), np.where(better, sse_m, best_sse)
+        lobe = np.where(better, li, lobe)
+        spec = np.where(better[:, None, None], S, spec)
 
     def predict(kd, ks, nlt, spec):
         return nlt[:, :, None, :] * kd[..., None] + spec[:, :, None, :] * ks[..., None]
@@ -611,12 +659,13 @@ def reconstruct(kd, ks, p, dirs, basis, coeffs, mean=None, terms=None, diffuse: 
     if terms is None:
         nl, rv = phong_terms(dirs2)
         extra = (slice(None),) + (None,) * kd.ndim
+        sp = specular_term(lobe, p, rv, _local_half_vector(dirs2), nl, view_cosines(dirs2))[extra]
         nl = _with_diffuse(nl, view_cosines(dirs2), diffuse)[extra]
-        sp = specular_term(lobe, p, rv, _local_half_vector(dirs2))[extra]
     else:
         t3 = [np.asarray(t, np.float64)[..., None] for t in terms]
-        nl = _with_diffuse(t3[0], t3[2] if len(t3) > 2 else None, diffuse)
-        sp = specular_term(lobe, p, t3[1], t3[3:6] if len(t3) >= 6 else None)
+        nv = t3[2] if len(t3) > 2 else None
+        nl = _with_diffuse(t3[0], nv, diffuse)
+        sp = specular_term(lobe, p, t3[1], t3[3:6] if len(t3) >= 6 else None, t3[0], nv)
     out = nl * kd[None] + sp * ks[None]
     basis = np.asarray(basis, np.float64)
     if basis.shape[0]:

@@ -60,11 +60,13 @@ class PipelineParams(BaseModel):
                                       "radius, past the scan's noise (0: none). 3 mm is best of 0/3/5 on the "
                                       "simulated can and can-ggx (+1.3 / +0.2 dB undeformed; docs/pipeline.md)")
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
-    lobes: list[Literal["phong", "aniso"]] = Field(
-        default_factory=lambda: ["phong", "aniso"], min_length=1, max_length=2,
+    lobes: list[Literal["phong", "aniso", "ggx"]] = Field(
+        default_factory=lambda: ["phong", "aniso"], min_length=1, max_length=3,
         description="candidate specular lobes, one chosen per patch by least squares: 'phong' (max(r·v,0)^p, "
-                    "the paper's) and 'aniso' (half-vector lobes 4× sharper across the patch's t or b axis, "
-                    "for fibres, weaves and brushed metal); ['phong'] is the paper's model")
+                    "the paper's), 'aniso' (half-vector lobes 4× sharper across the patch's t or b axis, "
+                    "for fibres, weaves and brushed metal) and 'ggx' (microfacet GGX lobes of width α, "
+                    "without and with Schlick's Fresnel, for rough plastics and metals); ['phong'] is the "
+                    "paper's model")
     exponents: list[float] = Field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64, 128],
                                    min_length=1, description="candidate Phong exponents (one chosen per patch)")
     diffuse: list[Literal["lambert", "coupled"]] = Field(

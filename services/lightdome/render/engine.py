@@ -236,12 +236,16 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
         nl = np.where(coupled[:, None], nl * btfmath.coupled_diffuse(nl, v_loc_l[..., 2]), nl)
     spec = rv ** data.p_exp[vis][:, None]
     lobes = data.lobe[vis]
-    if lobes.any():  # per-patch Phong: the anisotropic lobes from the half vector in the patch frame
+    if lobes.any():  # per-patch Phong: the half-vector lobes (anisotropic, GGX) in the patch frame
         h = normalize(l_loc + v_loc_l)
         for li in set(lobes.tolist()) - {0}:
             sel = lobes == li
-            spec[sel] = btfmath.anisotropic_lobe(h[sel, :, 2], h[sel, :, 0], h[sel, :, 1],
-                                                 data.p_exp[vis][sel][:, None], li)
+            if btfmath.LOBES[li].startswith("ggx"):
+                spec[sel] = btfmath.ggx_lobe(h[sel, :, 2], l_loc[sel, :, 2], v_loc_l[sel, :, 2],
+                                             data.p_exp[vis][sel][:, None], li)
+            else:
+                spec[sel] = btfmath.anisotropic_lobe(h[sel, :, 2], h[sel, :, 0], h[sel, :, 1],
+                                                     data.p_exp[vis][sel][:, None], li)
     if req.options.model_only:
         coef = np.zeros((len(vis), L, 0))
     else:

@@ -30,6 +30,8 @@ DISTANT, POINT = 0, 1
 FALLOFF_CODES = {"none": 0, "inverse": 1, "inverse_square": 2}
 COUPLED_NORM = 1.0 / (1.0 - 0.5 ** 5) ** 2  # core.btf._COUPLED_NORM
 ANISO_RATIO = 4.0  # core.btf.ANISO_RATIO
+GGX, GGX_SCHLICK = 3, 4  # core.btf.LOBES
+GGX_F0 = 0.04  # core.btf.GGX_F0
 
 
 @njit(cache=True, nogil=True)
@@ -208,6 +210,21 @@ def _aniso(h0, h1, h2, n0, n1, n2, t0, t1, t2, p, lobe):
     return math.exp(e * math.log(hz))
 
 
+@njit(cache=True, nogil=True)
+def _ggx(nh, nl, nv, alpha, lobe):
+    """core.btf.ggx_lobe for one n·h, n·l, n·v."""
+    if nh <= 0.0 or nl <= 0.0 or nv <= 0.0:
+        return 0.0
+    a2 = alpha * alpha
+    d = a2 / (nh * nh * (a2 - 1.0) + 1.0)
+    g = (2.0 * nl / (nl + math.sqrt(a2 + (1.0 - a2) * nl * nl))) * (2.0 / (nv + math.sqrt(a2 + (1.0 - a2) * nv * nv)))
+    s = d * d * g
+    if lobe == GGX_SCHLICK:
+        lh = min(max((nl + nv) / (2.0 * nh), 0.0), 1.0)
+        s *= 1.0 + (1.0 / GGX_F0 - 1.0) * (1.0 - lh) ** 5
+    return s
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_ok, record, p_exp, diffuse, lobe,
                  t_ref, use_mean, coef, fade, nl_patch, spec_patch, texel_phong, cof, rest_vn, def_vn, faces,
@@ -221,7 +238,8 @@ def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_o
     ``code`` and lamp, faded by ``fade`` (C, L) at the horizon), plus Phong: per patch (``nl_patch``,
     ``spec_patch`` (C, L), the diffuse model included) or, for ``texel_phong`` stores, per pixel with
     the interpolated texel normal, the patch's ``diffuse`` model (P,) (1: coupled, core.btf) and its
-    specular ``lobe`` (P,) (0 Phong; 1, 2 anisotropic about ``t_ref`` (C, 3), the (deformed) patch frame's t)
+    specular ``lobe`` (P,) (0 Phong; 1, 2 anisotropic about ``t_ref`` (C, 3), the (deformed) patch frame's t;
+    3, 4 GGX)
     (deformed: turned by the patch's normal map ``cof`` and the smallest rotation from the rest to the
     deformed vertex normal), times falloff · intensity · colour (``lcol``) · ``shadow`` (N, L); 8-bit
     units in, 1.0 = 255 out.
@@ -314,13 +332,16 @@ def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_o
                 nl = tn0 * lx0 + tn1 * lx1 + tn2 * lx2
                 rv = 2.0 * nl * nv - (lx0 * vx0 + lx1 * vx1 + lx2 * vx2)
                 nl = max(nl, 0.0)
-                if diffuse[p] == 1:
-                    nl *= _coupled(nl, nv)
                 if lobe[p] == 0:
                     sp = math.pow(rv, p_exp[p]) if rv > 0.0 else 0.0
+                elif lobe[p] >= GGX:
+                    h0, h1, h2 = _unit(lx0 + vx0, lx1 + vx1, lx2 + vx2)
+                    sp = _ggx(h0 * tn0 + h1 * tn1 + h2 * tn2, nl, nv, p_exp[p], lobe[p])
                 else:
                     sp = _aniso(lx0 + vx0, lx1 + vx1, lx2 + vx2, tn0, tn1, tn2, t_ref[c, 0], t_ref[c, 1],
                                 t_ref[c, 2], p_exp[p], lobe[p])
+                if diffuse[p] == 1:
+                    nl *= _coupled(nl, nv)
             else:
                 nl = nl_patch[c, l]
                 sp = spec_patch[c, l]
