@@ -276,3 +276,29 @@ def test_the_fit_recovers_a_ggx_lobe_and_its_width():
     assert btf.ggx_lobe(nh, 0.9, 0.9, 0.1, ggx) < btf.ggx_lobe(nh, 0.9, 0.9, 0.3, ggx)
     assert btf.ggx_lobe(1.0, 0.2, 0.2, 0.2, schlick) > 2 * btf.ggx_lobe(1.0, 0.2, 0.2, 0.2, ggx)
     assert btf.ggx_lobe(0.9, -0.1, 0.5, 0.2, ggx) == 0.0  # lamp below the horizon
+
+
+def test_a_clipped_ggx_highlight_is_fitted_as_a_lower_bound():
+    """A bright GGX highlight clipped at full scale (flagged in terms[6], as the extraction does): a fit
+    that took the clipped values as they are would see a broad, flat lobe; censored, the patch gets GGX
+    with its α and a peak ks above the clip (up to GGX_MAX_VALUE)."""
+    rng = np.random.default_rng(5)
+    B, M, T, C = 1, 120, 4, 3
+    dirs = _dirs(M, rng)[None]
+    kd = rng.uniform(20, 40, (B, T, C))
+    ks = np.full((B, T, C), 900.0)
+    truth = btf.phong_eval(kd[0], ks[0], 0.2, dirs[0], lobe=btf.LOBES.index("ggx"))[None]
+    Y = np.minimum(truth + rng.normal(0, 0.5, truth.shape), 255.0)
+    nl, rv = btf.phong_terms(dirs)
+    hz, ht, hb = btf._local_half_vector(dirs)
+    per_texel = [np.repeat(a[..., None], T, axis=2) for a in (nl, rv, btf.view_cosines(dirs), hz, ht, hb)]
+    sat = Y.max(axis=3) >= 255.0
+    assert sat.any()
+    W, valid = np.ones((B, M, T), bool), np.ones((B, M), bool)
+    got = btf.compress_block(Y, W, valid, dirs, max_rank=4, lobes=("phong", "aniso", "ggx"),
+                             terms=(*per_texel, sat))[0]
+    assert (btf.LOBES[got.lobe], got.p) == ("ggx", 0.2)
+    np.testing.assert_allclose(got.ks, 900.0, rtol=0.05)
+    uncensored = btf.compress_block(Y, W, valid, dirs, max_rank=4, lobes=("phong", "aniso", "ggx"),
+                                    terms=tuple(per_texel))[0]
+    assert uncensored.p != 0.2 or uncensored.lobe != got.lobe

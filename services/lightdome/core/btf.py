@@ -63,7 +63,12 @@ LOBES = ("phong", "aniso_t", "aniso_b", "ggx", "ggx_schlick")
 ANISO_RATIO = 4.0
 DEFAULT_ANISO_EXPONENTS = (4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
 GGX_F0 = 0.04
-DEFAULT_GGX_ALPHAS = (0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.45, 0.7)
+DEFAULT_GGX_ALPHAS = (0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.25, 0.3, 0.45, 0.7)
+# a GGX lobe replaces the patch's Phong or anisotropic lobe only where it cuts the squared error by 10 %: on
+# the ray-cast can (Ashikhmin-Shirley lobes) the marginal choices (median 4 % less error) extrapolated worse
+# to lamps beyond the captured range (-1.5 dB on three-lamp requests)
+GGX_MARGIN = 0.9
+GGX_MAX_VALUE = 2040.0  # the largest ks of a GGX lobe: a sharp metal highlight's peak lies far above the clip
 LOBE_FORMULA = ("aniso_t/aniso_b: S = max(n.h, 0)^e, h = unit(l + v), e = (p_t*h_t^2 + p_b*h_b^2)/(h_t^2 + h_b^2) "
                 "((p_t + p_b)/2 where h_t = h_b = 0), h_t, h_b the components of h along t' = unit(t - (t.n) n) "
                 "(t = row 0 of patches/frame) and b' = n x t'; aniso_t: p_t = 4 p, p_b = p; aniso_b: p_t = p, "
@@ -562,19 +567,10 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     bad = set(lobes) - {"phong", "aniso", "ggx"}
     if bad:
         raise ValueError(f"lobes must be among 'phong', 'aniso' and 'ggx', not {sorted(bad)}")
-    candidates = []  # (lobe index, width parameter, regressor function)
     if "aniso" in lobes or "ggx" in lobes:
         hv = _half_vector_factors(dirs, terms, T)
-    if "aniso" in lobes:
-        candidates += [(li, float(pa), lambda li=li, pa=pa: anisotropic_lobe(*hv, float(pa), li))
-                       for li in (1, 2) for pa in aniso_exponents]
-    if "ggx" in lobes:
-        if nvt is None:
-            raise ValueError("a GGX lobe needs terms = (nl, rv, nv, n·h, h_t, h_b)")
-        candidates += [(li, float(a), lambda li=li, a=a: ggx_lobe(hv[0], nl_lambert, nvt, float(a), li))
-                       for li in (LOBES.index("ggx"), LOBES.index("ggx_schlick")) for a in ggx_alphas]
-    for li, pa, regressor in candidates:
-        S = regressor()
+    for li, pa in [(li, pa) for li in (1, 2) for pa in aniso_exponents] if "aniso" in lobes else []:
+        S = anisotropic_lobe(*hv, float(pa), li)
         kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, Wt, nlt, S, (1.0,), ks_per=ks_per)
         better = sse_m < best_sse - 1e-9 * np.maximum(best_sse, 1.0)
         if not better.any():
@@ -588,16 +584,55 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     def predict(kd, ks, nlt, spec):
         return nlt[:, :, None, :] * kd[..., None] + spec[:, :, None, :] * ks[..., None]
 
+    # clipped observations (terms[6], from the extraction) are lower bounds: a GGX lobe is fitted without
+    # them and scored with them censored (only a prediction below the clipped value is an error), against
+    # the other lobes scored the same way
+    sat = None
+    if terms is not None and len(terms) > 6:
+        sat = np.ascontiguousarray(np.asarray(terms[6], bool).transpose(0, 2, 1)) & Wt
+        sat = sat if sat.any() else None
+
+    def censored_sse(kd, ks, spec):
+        err = Yt - predict(kd, ks, nlt, spec)
+        err = np.where(sat[:, :, None, :], np.maximum(err, 0.0), err)
+        return np.sum(np.where(Wt[:, :, None, :], err * err, 0.0), axis=(1, 2, 3))
+
+    if "ggx" in lobes:
+        if nvt is None:
+            raise ValueError("a GGX lobe needs terms = (nl, rv, nv, n·h, h_t, h_b)")
+        score = best_sse if sat is None else censored_sse(kd, ks, spec)
+        for li in (LOBES.index("ggx"), LOBES.index("ggx_schlick")):
+            for a in ggx_alphas:
+                S = ggx_lobe(hv[0], nl_lambert, nvt, float(a), li)
+                kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, Wt if sat is None else Wt & ~sat, nlt, S, (1.0,),
+                                                       max_value=GGX_MAX_VALUE, ks_per=ks_per)
+                if sat is not None:
+                    sse_m = censored_sse(kd_m, ks_m, S)
+                # against another lobe GGX must win by GGX_MARGIN, among GGX widths the smaller error wins
+                bar = np.where(lobe >= LOBES.index("ggx"), score, GGX_MARGIN * score)
+                better = sse_m < bar - 1e-9 * np.maximum(bar, 1.0)
+                if not better.any():
+                    continue
+                kd = np.where(better[:, None, None], kd_m, kd)
+                ks = np.where(better[:, None, None], ks_m, ks)
+                p, score = np.where(better, float(a), p), np.where(better, sse_m, score)
+                lobe = np.where(better, li, lobe)
+                spec = np.where(better[:, None, None], S, spec)
+
     mask = Wt[:, :, None, :]
     pred = predict(kd, ks, nlt, spec)
+    # a GGX patch's prediction above a clipped observation is no error (the residual there is zero)
+    cens = None if sat is None else (sat & (lobe >= LOBES.index("ggx"))[:, None, None])[:, :, None, :]
     R0 = np.where(mask, Yt - pred, 0.0)  # plain least squares, for the "no clamp" figure
+    if cens is not None:
+        R0 = np.where(cens & (R0 < 0), 0.0, R0)
     if clamp is not None and refit_outliers:
         # residuals beyond the clamp are errors, not appearance: refit Phong without them, where enough
         # entries remain (at least half of the observed ones); Phong patches choose their exponent again,
         # anisotropic ones keep lobe and exponent
         inl = Wt & (np.abs(R0).max(axis=2) <= clamp)
         refit = inl.sum(axis=(1, 2)) >= 0.5 * Wt.sum(axis=(1, 2))
-        r_ph, r_an = refit & (lobe == 0), refit & (lobe != 0)
+        r_ph, r_an = refit & (lobe == 0), refit & (lobe != 0) & (lobe < LOBES.index("ggx"))  # GGX keeps its fit
         if r_ph.any():
             kd2, ks2, p2, _ = fit_phong_batch(Yt[r_ph], inl[r_ph], nlt[r_ph], rvt[r_ph], exponents,
                                               bound_mask=Wt[r_ph], ks_per=ks_per)
@@ -610,6 +645,8 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
         if refit.any():
             pred[refit] = predict(kd[refit], ks[refit], nlt[refit], spec[refit])
     R = np.where(mask, Yt - pred, 0.0)
+    if cens is not None:
+        R = np.where(cens & (R < 0), 0.0, R)
     Rc = clamp_residual(R, clamp)
     Yobs = np.where(mask, Yt, 0.0)
     out = []

@@ -1305,6 +1305,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     tnv = np.zeros((Pb, M, T), np.float32)  # n·v, for the coupled diffuse model
     # the half vector's n·h and components along each texel's tangent axes, for the anisotropic lobes
     thz, tht, thb = (np.zeros((Pb, M, T), np.float32) for _ in range(3))
+    tsat = np.zeros((Pb, M, T), bool)  # kept observations that are clipped, for the GGX lobes' censored fit
     dirs = np.zeros((Pb, M, 4), np.float32)
     excl = np.zeros((Pb, len(EXCLUSION_KINDS)), np.int64)
     x = pos.reshape(-1, 3)
@@ -1376,7 +1377,8 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
             remaining &= ~mk
         Y[:, m] = col.reshape(Pb, T, 3)
         W[:, m] = ok.reshape(Pb, T)
-    return Y, W, dirs, excl, has, (tnl, trv, tnv, thz, tht, thb)
+        tsat[:, m] = (ok & saturated).reshape(Pb, T)
+    return Y, W, dirs, excl, has, (tnl, trv, tnv, thz, tht, thb, tsat)
 
 
 def run_block(spec: dict, block: int, progress: Progress = _noop) -> dict:
