@@ -40,7 +40,16 @@ SCRIPT = textwrap.dedent('''
             ca, cb = np.clip(cos_nl, 0, 1), np.clip(cos_nv, 0, 1)
             nl = nl * ((1 - (1 - ca / 2) ** 5) * (1 - (1 - cb / 2) ** 5) / (1 - 0.5 ** 5) ** 2)[..., None]
         lobe = int(g["phong/lobe"][p]) if "phong/lobe" in g else 0
-        if lobe:  # anisotropic half-vector lobe about the patch frame's t (docs/stores.md)
+        if a["lobes"][lobe].startswith("ggx"):  # microfacet GGX lobe of width α = phong/p (docs/stores.md)
+            h = unit(l + v)
+            nh, a2 = np.sum(n * h, -1), pe * pe
+            g1 = lambda x: 2 * x / (x + np.sqrt(a2 + (1 - a2) * x * x))  # noqa: E731
+            xl, xv = np.maximum(cos_nl, 1e-12), np.maximum(cos_nv, 1e-12)
+            s = (a2 / (nh * nh * (a2 - 1) + 1)) ** 2 * g1(xl) * g1(xv) / xv
+            if a["lobes"][lobe] == "ggx_schlick":
+                s = s * (1 + (1 / 0.04 - 1) * (1 - np.clip((cos_nl + cos_nv) / (2 * nh), 0, 1)) ** 5)
+            spec = np.where((nh > 0) & (cos_nl > 0) & (cos_nv > 0), s, 0.0)[..., None]
+        elif lobe:  # anisotropic half-vector lobe about the patch frame's t (docs/stores.md)
             h = unit(l + v)
             t = g["patches/frame"][p, 0].astype(float)
             tp = unit(t - np.sum(t * n, -1)[..., None] * n)
@@ -70,7 +79,7 @@ def test_plain_zarr_reader_reconstructs_like_lightdome(inline_store, tmp_path):
     st = BTFStore.open(inline_store)
     lobes, diffuse = st.lobes(), st.diffuse_models()
     # patches on an anisotropic lobe, on Phong, and on each diffuse model, where the store has them
-    picks = {int(np.flatnonzero(lobes == k)[0]) for k in (0, 1, 2) if (lobes == k).any()}
+    picks = {int(np.flatnonzero(lobes == k)[0]) for k in (0, 1, 2, 3, 4) if (lobes == k).any()}
     picks |= {int(np.flatnonzero(diffuse == k)[0]) for k in (0, 1) if (diffuse == k).any()}
     assert (lobes != 0).any()  # the check covers the anisotropic formula
     for p in sorted(picks):

@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+from lightdome.core import btf as btfmath
 from lightdome.stores.btf import BTFStore
 
 
@@ -35,11 +36,14 @@ def test_fit_and_compression_reconstruct_the_observations(inline_store):
     assert q["patches_with_data"] == st.n_patches
     assert sum(q["excluded_texel_samples"].values()) > 0
     # exponents were chosen per patch, among the candidates, and so were the diffuse models
-    assert set(np.unique(st.phong["p"])) <= {1, 2, 4, 8, 16, 32, 64, 128}
+    ggx = st.phong["lobe"] >= 3  # GGX patches hold a width α, the others an exponent
+    assert set(np.unique(st.phong["p"][~ggx])) <= {1, 2, 4, 8, 16, 32, 64, 128}
+    assert set(np.unique(st.phong["p"][ggx]).tolist()) <= set(np.float32(btfmath.DEFAULT_GGX_ALPHAS).tolist())
     assert set(np.unique(st.phong["diffuse"])) <= {0, 1}
     assert sum(q["diffuse_models"].values()) == q["patches_with_data"]
     assert st.attrs["diffuse_models"] == ["lambert", "coupled"]
-    assert set(np.unique(st.phong["lobe"])) <= {0, 1, 2} and st.attrs["lobes"] == ["phong", "aniso_t", "aniso_b"]
+    assert set(np.unique(st.phong["lobe"])) <= {0, 1, 2, 3, 4}
+    assert st.attrs["lobes"] == ["phong", "aniso_t", "aniso_b", "ggx", "ggx_schlick"]
     assert sum(q["lobes"].values()) == q["patches_with_data"]
 
 

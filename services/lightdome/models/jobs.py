@@ -61,12 +61,12 @@ class PipelineParams(BaseModel):
                                       "simulated can and can-ggx (+1.3 / +0.2 dB undeformed; docs/pipeline.md)")
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
     lobes: list[Literal["phong", "aniso", "ggx"]] = Field(
-        default_factory=lambda: ["phong", "aniso"], min_length=1, max_length=3,
+        default_factory=lambda: ["phong", "aniso", "ggx"], min_length=1, max_length=3,
         description="candidate specular lobes, one chosen per patch by least squares: 'phong' (max(r·v,0)^p, "
                     "the paper's), 'aniso' (half-vector lobes 4× sharper across the patch's t or b axis, "
                     "for fibres, weaves and brushed metal) and 'ggx' (microfacet GGX lobes of width α, "
-                    "without and with Schlick's Fresnel, for rough plastics and metals); ['phong'] is the "
-                    "paper's model")
+                    "without and with Schlick's Fresnel, for rough plastics and metals; clipped samples as lower "
+                    "bounds; +2 dB on can-ggx under Mitsuba, neutral on the can); ['phong'] is the paper's model")
     exponents: list[float] = Field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64, 128],
                                    min_length=1, description="candidate Phong exponents (one chosen per patch)")
     diffuse: list[Literal["lambert", "coupled"]] = Field(
