@@ -355,8 +355,8 @@ def test_motion_follows_the_emanual_profile(spawn):
     end = move["start_time"] + move["duration_s"]
     assert any(m for _, m, _ in samples), "Moving was never seen as 1"
     for t, moving, pos in samples:  # Moving is 1 exactly while the modelled profile runs
-        if t < end - 1e-3:
-            assert moving == 1 and start <= pos < goal
+        if t < end - 1e-3:  # (in its last instants the profile is within half a tick: it reads the goal)
+            assert moving == 1 and start <= pos <= goal
         else:
             assert moving == 0 and pos == goal
     positions = [p for *_, p in samples]
