@@ -201,7 +201,8 @@ def test_job_with_its_btf_store_on_s3(up, s3):
 def test_dashboard_whole_flow_on_the_real_services(up, artifacts_dir):
     """The dashboard in headless Chromium on the real stack: capture, process, object, render, truth."""
     sync_api = pytest.importorskip("playwright.sync_api")
-    from tests.web.test_dashboard import ARGS, CHROMIUM, start_capture, submit_job
+    from tests.web.conftest import ARGS, CHROMIUM
+    from tests.web.test_dashboard import start_capture, submit_job
 
     expect = sync_api.expect
     with sync_api.sync_playwright() as p:

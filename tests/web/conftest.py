@@ -14,6 +14,22 @@ import pytest
 from lightdome.stack import commands
 from tests.conftest import REPO, stop_process, wait_for
 
+# Debian's Chromium, driven headless by Playwright (the browser tests, marker ``browser``)
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+        "--disable-sync", "--no-first-run"]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """One headless Chromium per test module."""
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        yield b
+        b.close()
+
+
 TOKEN = "test-token-7"
 STANDINS = Path(__file__).with_name("standins.py")
 

@@ -20,11 +20,8 @@ from tests.conftest import stop_process, wait_for
 from tests.web.conftest import TOKEN, free_port, healthy, start, start_gateway
 
 pytest.importorskip("playwright.sync_api")
-from playwright.sync_api import expect, sync_playwright  # noqa: E402
+from playwright.sync_api import expect  # noqa: E402
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-        "--disable-sync", "--no-first-run"]
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 PROVENANCE = {"capture": "/lab/captures/s1.zarr", "capture_session": "s1", "scan": "/lab/objects/can.scan.ply",
               "parameters": {"max_rank": 8, "block_size": 16}, "versions": {"lightdome": "0.1.0"},
@@ -32,13 +29,6 @@ PROVENANCE = {"capture": "/lab/captures/s1.zarr", "capture_session": "s1", "scan
 
 pytestmark = pytest.mark.browser
 
-
-@pytest.fixture(scope="module")
-def browser():
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        yield b
-        b.close()
 
 
 @pytest.fixture(scope="module")

@@ -17,25 +17,17 @@ import httpx
 import pytest
 
 pytest.importorskip("playwright.sync_api")
-from playwright.sync_api import expect, sync_playwright  # noqa: E402
+from playwright.sync_api import expect  # noqa: E402
 
 from lightdome.sim.servos.testing import spawn_emulator  # noqa: E402
 from lightdome.stack import commands  # noqa: E402
 from tests.conftest import wait_for  # noqa: E402
 from tests.rig.conftest import sim_config  # noqa: E402
 from tests.web.conftest import TOKEN, free_port, healthy, start, start_gateway, stop  # noqa: E402
-from tests.web.test_dashboard import ARGS, CHROMIUM  # noqa: E402
 
 pytestmark = pytest.mark.browser
 TIME_SCALE = 20.0
 
-
-@pytest.fixture(scope="module")
-def browser():
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        yield b
-        b.close()
 
 
 @pytest.fixture
