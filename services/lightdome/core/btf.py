@@ -510,6 +510,13 @@ def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                           aniso_exponents=aniso_exponents, ggx_alphas=ggx_alphas)[0]
 
 
+def _adopt(better: np.ndarray, candidate: tuple, current: tuple) -> tuple:
+    """Per patch, a candidate fit's values (kd, ks, width, error, lobe, regressor) where ``better`` (B,) says
+    it wins, the current ones elsewhere (each broadcast along its own trailing axes)."""
+    return tuple(np.where(better.reshape(better.shape + (1,) * (np.ndim(c) - 1)), n, c)
+                 for n, c in zip(candidate, current, strict=True))
+
+
 def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.ndarray, *,
                    clamp: float | None = DEFAULT_CLAMP, tolerance: float = DEFAULT_TOLERANCE,
                    max_rank: int | None = None, exponents=DEFAULT_EXPONENTS,
@@ -573,13 +580,9 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
         S = anisotropic_lobe(*hv, float(pa), li)
         kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, Wt, nlt, S, (1.0,), ks_per=ks_per)
         better = sse_m < best_sse - 1e-9 * np.maximum(best_sse, 1.0)
-        if not better.any():
-            continue
-        kd = np.where(better[:, None, None], kd_m, kd)
-        ks = np.where(better[:, None, None], ks_m, ks)
-        p, best_sse = np.where(better, float(pa), p), np.where(better, sse_m, best_sse)
-        lobe = np.where(better, li, lobe)
-        spec = np.where(better[:, None, None], S, spec)
+        if better.any():
+            kd, ks, p, best_sse, lobe, spec = _adopt(better, (kd_m, ks_m, float(pa), sse_m, li, S),
+                                                     (kd, ks, p, best_sse, lobe, spec))
 
     def predict(kd, ks, nlt, spec):
         return nlt[:, :, None, :] * kd[..., None] + spec[:, :, None, :] * ks[..., None]
@@ -611,13 +614,9 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                 # against another lobe GGX must win by GGX_MARGIN, among GGX widths the smaller error wins
                 bar = np.where(lobe >= LOBES.index("ggx"), score, GGX_MARGIN * score)
                 better = sse_m < bar - 1e-9 * np.maximum(bar, 1.0)
-                if not better.any():
-                    continue
-                kd = np.where(better[:, None, None], kd_m, kd)
-                ks = np.where(better[:, None, None], ks_m, ks)
-                p, score = np.where(better, float(a), p), np.where(better, sse_m, score)
-                lobe = np.where(better, li, lobe)
-                spec = np.where(better[:, None, None], S, spec)
+                if better.any():
+                    kd, ks, p, score, lobe, spec = _adopt(better, (kd_m, ks_m, float(a), sse_m, li, S),
+                                                          (kd, ks, p, score, lobe, spec))
 
     mask = Wt[:, :, None, :]
     pred = predict(kd, ks, nlt, spec)
