@@ -46,4 +46,3 @@ def test_report_sizes_a_store_on_s3_like_on_disk(inline_store, s3_endpoint, monk
     assert local["store_data_bytes"] > 0 and local["compression_ratio"] is not None
     assert remote["store_data_bytes"] == local["store_data_bytes"]
     assert remote["compression_ratio"] == local["compression_ratio"]
-    assert stages.stored_bytes(inline_store, ("no/such/array",)) == 0

@@ -480,19 +480,6 @@ class BTFStore:
     def blocks_done(self) -> np.ndarray:
         return self._a("blocks/done") if self.has("blocks/done") else np.zeros(0, bool)
 
-    def nbytes_stored(self) -> int:
-        """Bytes on disk of the store (local stores only; 0 when it cannot be measured)."""
-        import os
-
-        root = self.url
-        if not root or "://" in root or not os.path.isdir(root):
-            return 0
-        total = 0
-        for dirpath, _, files in os.walk(root):
-            for f in files:
-                total += os.path.getsize(os.path.join(dirpath, f))
-        return total
-
     # ---- bytes: what a renderer needs against what was captured ------------------------------------------
     def _listing(self) -> dict[str, int]:
         """key → bytes of every object of the store as stored (chunks after the codecs, zarr.json files),

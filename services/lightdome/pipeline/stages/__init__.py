@@ -56,7 +56,7 @@ from .common import (
     work_path,
 )
 from .fill import fill, fill_unseen_texels
-from .finalise import DATA_ARRAYS, finalise, quality_report, stored_bytes
+from .finalise import finalise, quality_report
 from .patches import make_patches
 from .prepare import PHONG_NORMALS, prepare
 from .silhouettes import (
@@ -73,14 +73,14 @@ from .truth import alignment_errors, scan_truth, true_masks_for, true_surface
 
 __all__ = [
     "align", "alignment_errors", "as_params", "backdrop_of", "backdrop_of_noise", "bilinear", "camera_of",
-    "carve", "carve_volume", "DATA_ARRAYS", "difference_sigma", "EXCLUSION_KINDS", "extract_block", "fill",
+    "carve", "carve_volume", "difference_sigma", "EXCLUSION_KINDS", "extract_block", "fill",
     "fill_unseen_texels", "finalise", "FIT_BATCH_ELEMENTS", "frame_gains", "hull_masks", "icp_point_to_plane",
     "install", "iou", "is_capture_store", "JobInputError", "lamp_falloff_of", "lamp_of", "load_scan",
     "make_patches", "mark_started", "mark_work", "n_blocks_of", "nominal_exposure_of", "open_capture", "open_out",
     "partial_path", "PHONG_NORMALS", "_plate", "plate_noise_sigma", "platform_of", "prepare", "Progress",
     "quality_report", "radiometry_attrs", "record", "refine_on_silhouettes", "register_scan", "render_masks",
     "render_masks_moved", "run_block", "run_inline", "sample_geometry", "scan_truth", "SEQUENTIAL",
-    "silhouette_mask", "silhouette_mask_noise", "silhouettes", "StageContext", "stored_bytes", "true_masks_for",
+    "silhouette_mask", "silhouette_mask_noise", "silhouettes", "StageContext", "true_masks_for",
     "true_surface", "with_work_path", "work_path",
 ]
 

@@ -13,23 +13,6 @@ from lightdome.stores.btf import EXCLUSION_KINDS, BTFStore
 
 from .common import Progress, StageContext, _installed_by, _noop, install, open_out, record
 
-#: the groups and arrays whose stored bytes the compression ratio counts: the BTF's own data
-DATA_ARRAYS = ("phong", "pca", "samples/dirs", "patches/frame")
-
-
-def stored_bytes(url: str, names: tuple[str, ...] = DATA_ARRAYS) -> int:
-    """Bytes stored below ``url/<name>`` for each of ``names`` (every file, metadata included; 0 for a name
-    that is not there), through fsspec: a local path or an object-storage URL such as ``s3://``."""
-    import fsspec
-
-    fs, root = fsspec.core.url_to_fs(url)
-    total = 0
-    for name in names:
-        path = f"{root.rstrip('/')}/{name}"
-        if fs.exists(path):
-            total += int(fs.du(path, total=True))
-    return total
-
 
 def quality_report(store: BTFStore) -> dict:
     """The quality figures of a finished store (also ``lightdome report``)."""
