@@ -7,7 +7,9 @@ leaves a frame that looks written but is not, and a resumed session never overwr
 from __future__ import annotations
 
 import importlib.metadata
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zarr
@@ -17,6 +19,25 @@ from lightdome.stores import damage
 from lightdome.stores.damage import DamagedStore  # noqa: F401 (re-exported)
 
 CAPTURE_VERSION = 1
+
+
+def group_attrs(path: str | Path) -> dict | None:
+    """The attributes in a local zarr group's ``zarr.json`` (without opening the group), or None when that
+    file is missing or unreadable (a damaged or half-created store)."""
+    try:
+        meta = json.loads((Path(path) / "zarr.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(meta, dict):
+        return None
+    attrs = meta.get("attributes")
+    return attrs if isinstance(attrs, dict) else {}
+
+
+def is_capture_store(path: str | Path) -> bool:
+    """Whether ``path`` is (or lies inside) a zarr group with capture attributes."""
+    p = Path(path).resolve()
+    return any("lightdome_capture_version" in (group_attrs(q) or {}) for q in (p, *p.parents))
 
 
 VERSIONED_PACKAGES = ("lightdome", "numpy", "scipy", "zarr", "dynamixel-sdk", "open3d",

@@ -9,11 +9,12 @@ reader sees the whole store or nothing. Rename never replaces an existing target
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import uuid
 from pathlib import Path
+
+from lightdome.stores.capture import group_attrs, is_capture_store
 
 # a partial store in these states will never be installed (the job failed or was cancelled)
 _DEAD_STATES = ("failed", "cancelled")
@@ -31,26 +32,16 @@ class StoreExists(FileExistsError):
     pass
 
 
-def _attrs(store: Path) -> dict | None:
-    """The store's attributes, or None when its ``zarr.json`` cannot be read (a damaged store)."""
-    try:
-        meta = json.loads((store / "zarr.json").read_text())
-        attrs = meta.get("attributes") if isinstance(meta, dict) else None
-        return attrs if isinstance(attrs, dict) else {}
-    except (OSError, ValueError, UnicodeDecodeError):
-        return None
-
-
 def writers(root: Path, object_id: str) -> list[str]:
     """Why ``<id>.zarr`` is being written, one sentence per writer (empty: nobody writes it)."""
     out = []
     for partial in sorted(root.glob(f"{object_id}.zarr.partial-*")):
         job = partial.name.rsplit(".partial-", 1)[1]
-        status = (_attrs(partial) or {}).get("status")  # unreadable: still being created
+        status = (group_attrs(partial) or {}).get("status")  # unreadable: still being created
         if status not in _DEAD_STATES:
             out.append(f"job {job} is writing a new store for {object_id!r} ({partial.name}, status "
                        f"{status or 'starting'})")
-    status = (_attrs(root / f"{object_id}.zarr") or {}).get("status")
+    status = (group_attrs(root / f"{object_id}.zarr") or {}).get("status")
     if status == "running":
         out.append(f"{object_id}.zarr is being written in place (status 'running')")
     return out
@@ -60,7 +51,7 @@ def _check_deletable(root: Path, object_id: str) -> Path:
     store = root / f"{object_id}.zarr"
     if not store.is_symlink() and not (store / "zarr.json").exists():
         raise StoreMissing(f"unknown object {object_id!r} (no store {store.name} in the objects folder)")
-    if "lightdome_capture_version" in (_attrs(store) or {}):
+    if is_capture_store(store):
         raise StoreBusy(f"{store.name} is a capture store; captures are never deleted or renamed here")
     busy = writers(root, object_id)
     if busy:

@@ -4,7 +4,6 @@ being written (its partial path, install over ``out``), and the record of each s
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable
@@ -18,7 +17,7 @@ from lightdome.core.camera import PinholeCamera
 from lightdome.core.conventions import lamp_position, object_rotation
 from lightdome.models.jobs import JobRequest, PipelineParams
 from lightdome.stores.btf import BTFStore
-from lightdome.stores.capture import CaptureStore
+from lightdome.stores.capture import CaptureStore, is_capture_store  # noqa: F401 (re-exported)
 
 Progress = Callable[[str, float, str], None]
 
@@ -238,21 +237,6 @@ def work_path(spec: dict | StageContext) -> str:
 
 def open_out(spec: dict | StageContext) -> BTFStore:
     return BTFStore.open(work_path(spec), mode="r+")
-
-
-def is_capture_store(path: str | Path) -> bool:
-    """Whether ``path`` is (or lies inside) a zarr group with capture attributes."""
-    p = Path(path).resolve()
-    for q in (p, *p.parents):
-        meta = q / "zarr.json"
-        if meta.is_file():
-            try:
-                attrs = json.loads(meta.read_text()).get("attributes") or {}
-            except (OSError, ValueError, AttributeError):
-                continue
-            if "lightdome_capture_version" in attrs:
-                return True
-    return False
 
 
 def mark_work(spec: dict | StageContext, status: str, reason: str | None = None) -> None:
