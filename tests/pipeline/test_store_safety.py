@@ -162,3 +162,42 @@ def stages_params() -> dict:
     from lightdome.models.jobs import PipelineParams
 
     return PipelineParams().model_dump()
+
+
+def test_of_jobs_racing_for_one_object_exactly_one_is_accepted(data, redis_url, key_prefix):
+    """Six submissions for the same new object at the same moment (and six retries of two cancelled jobs):
+    the check that no job writes the object and the job's record are one step, so exactly one wins."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    client, auth = _api(data, redis_url, key_prefix)
+    body = {"capture": str(data / "captures" / "cap.zarr"), "scan": str(data / "objects" / "scan.ply"),
+            "out": str(data / "objects" / "new.zarr"), "params": SMALL}
+    n = 6
+    start = threading.Barrier(n)
+
+    def post(path, json=None):
+        start.wait()
+        return client.post(path, json=json, headers=auth)
+
+    try:
+        with ThreadPoolExecutor(n) as pool:
+            answers = list(pool.map(lambda _: post("/v1/jobs", body), range(n)))
+        codes = sorted(r.status_code for r in answers)
+        assert codes == [202] + [409] * (n - 1), [r.text for r in answers]
+        winner = next(r.json() for r in answers if r.status_code == 202)
+        assert all(winner["id"] in r.json()["detail"] for r in answers if r.status_code == 409)
+        assert [j["id"] for j in client.get("/v1/jobs").json()["jobs"]] == [winner["id"]]
+
+        # a second job for the object once the first is cancelled; then both are retried at once
+        assert client.post(f"/v1/jobs/{winner['id']}/cancel", headers=auth).status_code == 200
+        second = client.post("/v1/jobs", json=body, headers=auth).json()
+        assert client.post(f"/v1/jobs/{second['id']}/cancel", headers=auth).status_code == 200
+        with ThreadPoolExecutor(n) as pool:
+            answers = list(pool.map(lambda i: post(f"/v1/jobs/{(winner, second)[i % 2]['id']}/retry"),
+                                    range(n)))
+        assert sorted(r.status_code for r in answers) == [202] + [409] * (n - 1), [r.text for r in answers]
+        states = sorted(j["state"] for j in client.get("/v1/jobs").json()["jobs"])
+        assert states == ["cancelled", "queued"]
+    finally:
+        _clean(redis_url, key_prefix)

@@ -18,7 +18,7 @@ from lightdome.common.observability import instrument
 from lightdome.common.security import install_guard, token_dependency
 from lightdome.models.api import document_errors
 from lightdome.models.jobs import STAGES, JobList, JobRequest, JobState, JobStatus
-from lightdome.pipeline.board import TERMINAL, open_board
+from lightdome.pipeline.board import TERMINAL, NotRetryable, OutBusy, open_board
 from lightdome.pipeline.settings import PipelineSettings
 
 
@@ -170,15 +170,16 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
             raise HTTPException(404, f"no job {job_id!r}")
         return JobStatus(**rec)
 
-    def _check_no_active_job(out: str) -> None:
-        """409 while another job that is not finished writes the same out."""
-        target = out if "://" in out else str(Path(out).resolve())
-        for rec in board().list():
-            r_out = (rec.get("request") or {}).get("out", "")
-            r_out = r_out if "://" in r_out else str(Path(r_out).resolve())
-            if rec["state"] not in TERMINAL and r_out == target:
-                raise HTTPException(409, f"job {rec['id']} ({rec['state']}) is writing {out!r}; wait for it "
-                                         "or cancel it first")
+    def _same_out(out: str):
+        """record -> whether that job writes ``out`` (paths compared resolved)."""
+        def key(o: str) -> str:
+            return o if "://" in o else str(Path(o).resolve())
+
+        target = key(out)
+        return lambda rec: key((rec.get("request") or {}).get("out", "")) == target
+
+    def _busy(exc: OutBusy) -> HTTPException:
+        return HTTPException(409, f"{exc}; wait for it or cancel it first")
 
     registry = instrument(app, "pipeline")
     registry.register(JobBoardCollector(board))
@@ -191,15 +192,19 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
     def submit_job(req: JobRequest) -> JobStatus:
         """Queue a job; 400 if the inputs cannot work."""
         from lightdome.pipeline import sizing, stages
-        from lightdome.pipeline.tasks import submit
+        from lightdome.pipeline.tasks import REQUEST_KEYS, submit
 
         _check_paths(req, settings)
-        _check_no_active_job(req.out)
         try:  # parameters chosen from the capture (the patch count) are fixed before the job is queued
             spec = sizing.resolve(req.model_dump())
         except stages.JobInputError as exc:
             raise HTTPException(400, str(exc)) from exc
         job_id = uuid.uuid4().hex[:12]
+        request = {k: spec[k] for k in REQUEST_KEYS if k in spec}
+        try:  # one job per out: the check and the record are one step, so of two racing requests one wins
+            board().create(job_id, request, stages.n_blocks_of(spec["params"]), writes_same_out=_same_out(req.out))
+        except OutBusy as exc:
+            raise _busy(exc) from exc
         submit(celery(), board(), spec, job_id)
         return status_of(job_id)
 
@@ -231,10 +236,12 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
         from lightdome.pipeline.tasks import submit
 
         st = status_of(job_id)
-        if st.state not in ("failed", "cancelled"):
-            raise HTTPException(409, f"only failed or cancelled jobs can be retried; job {job_id} is {st.state}")
-        _check_no_active_job(st.request.out)
-        board().reset_for_retry(job_id)
+        try:
+            board().reset_for_retry(job_id, writes_same_out=_same_out(st.request.out))
+        except NotRetryable as exc:
+            raise HTTPException(409, str(exc)) from exc
+        except OutBusy as exc:
+            raise _busy(exc) from exc
         submit(celery(), board(), st.request.model_dump(), job_id)
         return status_of(job_id)
 

@@ -21,6 +21,18 @@ STAGE_WEIGHTS = {"prepare": 2, "silhouettes": 5, "carve": 5, "align": 13, "patch
 TERMINAL = ("succeeded", "failed", "cancelled")
 
 
+class NotRetryable(RuntimeError):
+    pass
+
+
+class OutBusy(RuntimeError):
+    """Another job that has not finished writes the same out; ``job`` is its record."""
+
+    def __init__(self, job: dict):
+        super().__init__(f"job {job['id']} ({job['state']}) is writing {job['request'].get('out')!r}")
+        self.job = job
+
+
 def percent_for(stage: str | None, blocks_done: int, n_blocks: int, state: str) -> float:
     if state == "succeeded":
         return 100.0
@@ -48,13 +60,26 @@ class JobBoard:
     def _lock(self): ...
 
     # job records ---------------------------------------------------------------------------------
-    def create(self, job_id: str, request: dict, n_blocks: int) -> dict:
+    def create(self, job_id: str, request: dict, n_blocks: int, writes_same_out=None) -> dict:
+        """Record a new queued job. With ``writes_same_out`` (record -> bool), the check that no unfinished
+        job writes the same out and the creation are one step under the board's lock (two submissions
+        racing for one object: exactly one wins); otherwise raises :class:`OutBusy`."""
         rec = {"id": job_id, "state": "queued", "stage": None, "percent": 0.0, "eta_s": None, "error": None,
                "blocks_done": 0, "n_blocks": n_blocks, "created": time.time(), "started": None,
                "finished": None, "request": request, "attempt": 1}
-        self._put(job_id, rec)
+        with self._lock():
+            if writes_same_out is not None:
+                self._raise_if_out_busy(writes_same_out, job_id)
+            self._put(job_id, rec)
         self.event(job_id, "state", message="queued")
         return rec
+
+    def _raise_if_out_busy(self, writes_same_out, except_id: str) -> None:
+        """Call under the lock."""
+        for other in self._ids():
+            o = self._get(other)
+            if o and other != except_id and o["state"] not in TERMINAL and writes_same_out(o):
+                raise OutBusy(o)
 
     def get(self, job_id: str) -> dict | None:
         rec = self._get(job_id)
@@ -130,15 +155,23 @@ class JobBoard:
         rec = self._get(job_id)
         return bool(rec and rec["state"] == "cancelled")
 
-    def reset_for_retry(self, job_id: str) -> dict | None:
-        self._clear_blocks(job_id)
+    def reset_for_retry(self, job_id: str, writes_same_out=None) -> dict | None:
+        """Queue a failed or cancelled job again (None: no such job). Raises :class:`NotRetryable` when
+        it is not failed or cancelled (any more: two retries racing, one wins) and :class:`OutBusy` as
+        :meth:`create` does."""
         with self._lock():
             rec = self._get(job_id)
             if rec is None:
                 return None
+            if rec["state"] not in ("failed", "cancelled"):
+                raise NotRetryable(f"only failed or cancelled jobs can be retried; job {job_id} is "
+                                   f"{rec['state']}")
+            if writes_same_out is not None:
+                self._raise_if_out_busy(writes_same_out, job_id)
             rec.update(state="queued", stage=None, percent=0.0, eta_s=None, error=None, blocks_done=0,
                        started=None, finished=None, attempt=rec.get("attempt", 1) + 1)
             self._put(job_id, rec)
+        self._clear_blocks(job_id)  # tasks of the earlier attempt are dropped by their attempt number
         self.event(job_id, "state", message=f"retry (attempt {rec['attempt']})")
         return rec
 
