@@ -1,5 +1,5 @@
 """Delete and rename of objects through the render service, on real stores on disk: token, names, a job
-writing the object (its partial store, or a store written in place), and the caches forgetting."""
+writing the object (its partial store), and the caches forgetting."""
 
 from __future__ import annotations
 
@@ -114,11 +114,14 @@ def test_a_failed_or_cancelled_job_no_longer_blocks(client, objects):
     assert (objects / "a.zarr.partial-j1").is_dir()  # the job's own partial store stays for a retry
 
 
-def test_a_store_written_in_place_is_refused(client, objects):
+def test_a_store_left_running_by_an_interrupted_writer_can_be_deleted_not_renamed(client, objects):
+    """No job writes an object in place, so ``status: running`` there is a leftover, never a writer."""
     zarr.open_group(str(objects / "a.zarr"), mode="r+").attrs["status"] = "running"
-    r = client.delete("/v1/objects/a", headers=AUTH)
-    assert r.status_code == 409 and "being written in place" in r.json()["detail"]
+    r = client.post("/v1/objects/a/rename", json={"name": "c"}, headers=AUTH)
+    assert r.status_code == 409 and "interrupted writer" in r.json()["detail"]
     assert (objects / "a.zarr" / "zarr.json").is_file()
+    assert client.delete("/v1/objects/a", headers=AUTH).status_code == 200
+    assert ids(client) == ["b"]
 
 
 def test_a_damaged_store_can_be_deleted(client, objects):

@@ -22,10 +22,16 @@ CAPTURE_VERSION = 1
 
 
 def group_attrs(path: str | Path) -> dict | None:
-    """The attributes in a local zarr group's ``zarr.json`` (without opening the group), or None when that
-    file is missing or unreadable (a damaged or half-created store)."""
+    """The attributes in a zarr group's ``zarr.json`` (without opening the group; a local path or an fsspec
+    URL), or None when that file is missing or unreadable (a damaged or half-created store)."""
     try:
-        meta = json.loads((Path(path) / "zarr.json").read_text())
+        if "://" in str(path):  # object storage (s3://...): through fsspec, with its configured credentials
+            import fsspec
+
+            with fsspec.open(f"{str(path).rstrip('/')}/zarr.json", "rb") as f:
+                meta = json.loads(f.read())
+        else:
+            meta = json.loads((Path(path) / "zarr.json").read_text())
     except (OSError, ValueError, UnicodeDecodeError):
         return None
     if not isinstance(meta, dict):

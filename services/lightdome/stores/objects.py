@@ -1,8 +1,10 @@
 """Delete and rename of the BTF stores in an objects folder (``<root>/<id>.zarr``), never under a writer.
 
 A job writes its store beside the object as ``<id>.zarr.partial-<job>`` and renames it into place when it
-succeeds (``lightdome.pipeline.stages.partial_path``); a store written in place says ``status: running``.
-Either means someone is writing that object, so delete and rename refuse (:class:`StoreBusy`). Delete
+succeeds (``lightdome.pipeline.stages.partial_path``); while such a partial store is not failed or
+cancelled, someone is writing that object, so delete and rename refuse (:class:`StoreBusy`). No job writes
+an object in place, so a store that still says ``status: running`` was left by an interrupted writer
+(an in-process run, an older version): it can be deleted, not renamed. Delete
 first renames the store to a name no reader lists (``<id>.zarr.deleted-<random>``), then removes it, so a
 reader sees the whole store or nothing. Rename never replaces an existing target (``RENAME_NOREPLACE``).
 """
@@ -41,9 +43,6 @@ def writers(root: Path, object_id: str) -> list[str]:
         if status not in _DEAD_STATES:
             out.append(f"job {job} is writing a new store for {object_id!r} ({partial.name}, status "
                        f"{status or 'starting'})")
-    status = (group_attrs(root / f"{object_id}.zarr") or {}).get("status")
-    if status == "running":
-        out.append(f"{object_id}.zarr is being written in place (status 'running')")
     return out
 
 
@@ -98,6 +97,9 @@ def rename(root: str | Path, object_id: str, new_id: str) -> None:
     writes either name."""
     root = Path(root)
     store = _check_deletable(root, object_id)
+    if (group_attrs(store) or {}).get("status") == "running":
+        raise StoreBusy(f"{store.name} is incomplete (status 'running', left by an interrupted writer); "
+                        "delete it or process the capture again")
     target = root / f"{new_id}.zarr"
     if target.exists() or target.is_symlink():
         raise StoreExists(f"object {new_id!r} already exists ({target.name}); choose another name or "

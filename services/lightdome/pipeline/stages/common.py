@@ -216,9 +216,7 @@ def record(store: BTFStore, stage: str, t0: float, figures: dict) -> dict:
 def partial_path(out: str, job_id: str) -> str:
     """Where job ``job_id`` writes the store it will install at ``out``: beside it, named so that no
     reader takes it for an object (``<out>.partial-<job>``; the render service lists ``*.zarr`` only).
-    Object-storage URLs are written in place (no atomic rename there)."""
-    if "://" in out:
-        return out
+    On object storage (``s3://``) too: there the install is a copy (:func:`install`)."""
     return f"{out.rstrip('/')}.partial-{job_id}"
 
 
@@ -243,7 +241,7 @@ def mark_work(spec: dict | StageContext, status: str, reason: str | None = None)
     """Best effort: set ``status`` (failed / cancelled) and ``reason`` on the job's own partial store, so
     nobody takes it for a store being written. Never touches an installed store."""
     work = work_path(spec)
-    if work == (spec.out if isinstance(spec, StageContext) else spec["out"]) and "://" not in work:
+    if work == (spec.out if isinstance(spec, StageContext) else spec["out"]):
         return
     try:
         if "://" not in work and not (Path(work) / "zarr.json").is_file():
@@ -279,6 +277,8 @@ def install(spec: dict | StageContext) -> str:
     work, out = ctx.work_path, ctx.out
     if work == out:
         return out
+    if "://" in out:
+        return _install_on_object_storage(ctx)
     w, o = Path(work), Path(out)
     if not o.exists() and not o.is_symlink():
         os.rename(w, o)
@@ -302,10 +302,52 @@ def install(spec: dict | StageContext) -> str:
     return out
 
 
+def _install_on_object_storage(ctx: StageContext) -> str:
+    """``install`` where there is no rename (S3): copy the partial store's objects to ``out`` with the
+    group's ``zarr.json`` last, so a reader sees no store at ``out`` until all its data is there; an old
+    store is removed first (its ``zarr.json`` first), only once the new one is complete beside it. A worker
+    lost halfway leaves the complete partial store, and the retry's install starts over from it."""
+    import fsspec
+
+    from lightdome.stores.capture import group_attrs
+
+    work, out = ctx.work_path.rstrip("/"), ctx.out.rstrip("/")
+    fs, out_path = fsspec.core.url_to_fs(out)
+    work_path_ = fsspec.core.url_to_fs(work)[1]
+    old = group_attrs(out)
+    if old is not None:
+        if not ctx.request.replace:
+            raise JobInputError(f"out {out!r} exists (written since the job was submitted) and the job was "
+                                "not submitted with replace: true; the new store is left at " + repr(work))
+        if "lightdome_capture_version" in old:
+            raise JobInputError(f"out {out!r} is a capture store; it is never replaced")
+    if fs.exists(out_path):
+        if fs.exists(f"{out_path}/zarr.json"):
+            fs.rm(f"{out_path}/zarr.json")
+        fs.rm(out_path, recursive=True)
+    files = [f for f in fs.find(work_path_) if f != f"{work_path_}/zarr.json"]
+    if files:
+        fs.copy(files, [out_path + f[len(work_path_):] for f in files])
+    fs.copy(f"{work_path_}/zarr.json", f"{out_path}/zarr.json")
+    fs.rm(work_path_, recursive=True)
+    return ctx.out
+
+
 def _installed_by(ctx: StageContext) -> dict | None:
     """The report of ``out`` when this job already installed it there (else None)."""
     work, out = ctx.work_path, ctx.out
-    if work == out or not ctx.job or Path(work).exists() or not (Path(out) / "zarr.json").is_file():
+    if work == out or not ctx.job:
+        return None
+    if "://" in out:
+        import fsspec
+
+        if fsspec.core.url_to_fs(work)[0].exists(fsspec.core.url_to_fs(work)[1] + "/zarr.json"):
+            return None
+        from lightdome.stores.capture import group_attrs
+
+        if group_attrs(out) is None:
+            return None
+    elif Path(work).exists() or not (Path(out) / "zarr.json").is_file():
         return None
     try:
         st = BTFStore.open(out)
