@@ -98,3 +98,17 @@ def test_a_job_installs_its_store_on_s3_only_when_complete_and_replaces_only_whe
     assert r.status_code == 409 and "replace" in r.json()["detail"], r.text
     r = client.post("/v1/jobs", json={**spec, "out": "s3://ldinstall/cap.zarr", "replace": True}, headers=auth)
     assert r.status_code == 400 and "capture store" in r.json()["detail"], r.text
+
+    # the scan is read from S3 too, and `lightdome process` refuses the same outs before any work
+    import typer
+
+    from lightdome.pipeline.cli import _check_out
+
+    assert len(stages.load_scan("s3://ldinstall/scan.ply").triangles) > 0
+    with pytest.raises(stages.JobInputError, match="does not exist"):
+        stages.load_scan("s3://ldinstall/missing.ply")
+    for out, replace in (("s3://ldinstall/obj.zarr", False), ("s3://ldinstall/cap.zarr", True)):
+        with pytest.raises(typer.Exit):
+            _check_out(spec["capture"], out, replace)
+    _check_out(spec["capture"], "s3://ldinstall/obj.zarr", True)
+    _check_out(spec["capture"], "s3://ldinstall/new.zarr", False)

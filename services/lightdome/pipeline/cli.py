@@ -231,7 +231,17 @@ def _check_out(capture: str, out: str, replace: bool) -> None:
     without --replace (nothing has been written yet)."""
     from lightdome.pipeline.stages import is_capture_store
 
-    if "://" in out:
+    if "://" in out:  # object storage: what can be read there
+        from lightdome.stores.capture import group_attrs
+
+        attrs = group_attrs(out)
+        if attrs is not None and "lightdome_capture_version" in attrs:
+            typer.echo(f"--out {out} is a capture store; captures are never overwritten", err=True)
+            raise typer.Exit(2)
+        if attrs is not None and not replace:
+            typer.echo(f"--out {out} already holds a store; pass --replace to replace it (the old store "
+                       "stays until the new one is complete)", err=True)
+            raise typer.Exit(2)
         return
     o = Path(out)
     if "://" not in capture and (o == Path(capture) or o.is_relative_to(capture) or Path(capture).is_relative_to(o)):

@@ -96,10 +96,24 @@ def load_scan(path: str):
     """The scan as an Open3D TriangleMesh, or JobInputError if it is missing, not a mesh, or empty."""
     import open3d as o3d
 
-    p = Path(path)
-    if not p.is_file():
-        raise JobInputError(f"scan {path!r} does not exist")
-    mesh = o3d.io.read_triangle_mesh(str(p))
+    if "://" in path:  # object storage: Open3D reads files only, so through a local copy
+        import tempfile
+
+        import fsspec
+
+        try:
+            with fsspec.open(path, "rb") as f:
+                data = f.read()
+        except FileNotFoundError:
+            raise JobInputError(f"scan {path!r} does not exist") from None
+        with tempfile.NamedTemporaryFile(suffix=Path(path).suffix or ".ply") as tmp:
+            tmp.write(data)
+            tmp.flush()
+            mesh = o3d.io.read_triangle_mesh(tmp.name)
+    else:
+        if not Path(path).is_file():
+            raise JobInputError(f"scan {path!r} does not exist")
+        mesh = o3d.io.read_triangle_mesh(path)
     if len(mesh.triangles) == 0 or len(mesh.vertices) < 4:
         raise JobInputError(f"scan {path!r} is not a triangle mesh or is empty "
                             f"({len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles)")
