@@ -98,7 +98,7 @@ def sim_stack(opts: CaptureOptions, data_dir: Path):
                 data["camera"].update(kind="sim", url=dome_url())
                 data["scanner"].update(kind="sim", url=dome_url())
             if opts.drop_rate:
-                from lightdome.sim.servos.control import EmulatorClient
+                from lightdome.hardware.sim_devices import EmulatorClient
 
                 with EmulatorClient(Path(f"{link}.ctl")) as emu:
                     emu.set_faults(drop_rate=opts.drop_rate)

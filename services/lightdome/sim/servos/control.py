@@ -19,18 +19,18 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import socket
 import socketserver
 import threading
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel, ValidationError
 
+# the client side lives with the other clients of the simulation, below the rig that uses it
+from lightdome.hardware.sim_devices import ControlError, EmulatorClient, default_control_path
 
-def default_control_path(link: str | os.PathLike) -> Path:
-    """``<link>.ctl``: where the emulator listens unless told otherwise."""
-    return Path(f"{os.fspath(link)}.ctl")
+__all__ = ["ControlError", "ControlRequest", "ControlServer", "EmulatorClient", "default_control_path",
+           "dispatch"]
 
 
 FaultKind = Literal["overload", "overheat", "overheating", "voltage", "encoder", "shock", "stuck"]
@@ -163,96 +163,3 @@ class ControlServer:
             self._server = None
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
-
-
-class ControlError(RuntimeError):
-    """The emulator refused a control command."""
-
-
-class EmulatorClient:
-    """Client of the control socket. ``EmulatorClient("/tmp/dxl.ctl").state()["servos"]["1"]``."""
-
-    def __init__(self, path: str | os.PathLike, timeout: float = 5.0) -> None:
-        self.path = Path(path)
-        self.timeout = timeout
-        self._sock: socket.socket | None = None
-        self._file = None
-        self._lock = threading.Lock()
-
-    def _connect(self) -> None:
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        sock.settimeout(self.timeout)
-        sock.connect(os.fspath(self.path))
-        self._sock = sock
-        self._file = sock.makefile("rwb")
-
-    def request(self, cmd: str, **params: Any) -> dict:
-        """Send one command, return the reply; raises ControlError if the emulator refused it."""
-        with self._lock:
-            if self._sock is None:
-                self._connect()
-            assert self._file is not None
-            try:
-                self._file.write(json.dumps({"cmd": cmd, **params}).encode() + b"\n")
-                self._file.flush()
-                line = self._file.readline()
-            except OSError:
-                self.close_unlocked()
-                raise
-            if not line:
-                self.close_unlocked()
-                raise ConnectionError("emulator closed the control connection")
-        reply = json.loads(line)
-        if not reply.get("ok"):
-            raise ControlError(reply.get("error", "unknown error"))
-        return reply
-
-    def ping(self) -> bool:
-        return bool(self.request("ping")["ok"])
-
-    def state(self) -> dict:
-        """Every servo's registers of interest (keyed by str(id)), the faults and counters."""
-        return self.request("state")
-
-    def servo(self, servo_id: int) -> dict:
-        return self.state()["servos"][str(servo_id)]
-
-    def set_faults(self, **faults: Any) -> dict:
-        """drop_rate, corrupt_rate, latency_ms, stuck={id: bool}, load={id: current units}."""
-        if isinstance(faults.get("stuck"), dict):
-            faults["stuck"] = {str(k): v for k, v in faults["stuck"].items()}
-        if isinstance(faults.get("load"), dict):
-            faults["load"] = {str(k): v for k, v in faults["load"].items()}
-        return self.request("set_faults", **faults)["faults"]
-
-    def clear_faults(self) -> dict:
-        return self.request("clear_faults")["faults"]
-
-    def inject(self, servo_id: int, fault: str, at_time: float | None = None,
-               at_position: int | None = None) -> None:
-        params: dict[str, Any] = {"id": servo_id, "fault": fault}
-        if at_time is not None:
-            params["at_time"] = at_time
-        if at_position is not None:
-            params["at_position"] = at_position
-        self.request("inject", **params)
-
-    def set_time_scale(self, time_scale: float) -> None:
-        self.request("set_time_scale", time_scale=time_scale)
-
-    def close_unlocked(self) -> None:
-        for f in (self._file, self._sock):
-            if f is not None:
-                with contextlib.suppress(OSError):
-                    f.close()
-        self._file = self._sock = None
-
-    def close(self) -> None:
-        with self._lock:
-            self.close_unlocked()
-
-    def __enter__(self) -> EmulatorClient:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
