@@ -43,7 +43,7 @@ def make_capture(out: Path, frames: int, scene: str = "can") -> dict:
             raise SystemExit(f"--scene {scene} needs lightdome.sim ({exc})") from exc
         import numpy as np
 
-        from lightdome.pipeline.synthetic import paper72_poses, write_synthetic
+        from lightdome.sim.synthetic import paper72_poses, write_synthetic
 
         poses = paper72_poses()
         poses = np.concatenate([poses + [7.5 * k, 0, 0, 0] for k in range(-(-frames // 72))])[:frames]

@@ -92,7 +92,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     args = ap.parse_args()
     from lightdome.pipeline.settings import PipelineSettings
-    from lightdome.pipeline.synthetic import write_synthetic
+    from lightdome.sim.synthetic import write_synthetic
 
     vt = args.visibility_timeout or PipelineSettings().visibility_timeout_s
     print(f"visibility timeout {vt} s")

@@ -17,7 +17,7 @@ from tests.conftest import REPO
 @pytest.fixture(scope="session")
 def synth_capture(tmp_path_factory) -> dict:
     """A capture store, scan, truth transform and true masks of the built-in asymmetric blob."""
-    from lightdome.pipeline.synthetic import write_synthetic
+    from lightdome.sim.synthetic import write_synthetic
 
     return write_synthetic(tmp_path_factory.mktemp("synth") / "blob", shape="blob")
 

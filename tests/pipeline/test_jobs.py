@@ -121,8 +121,8 @@ def test_bad_input_fails_with_a_clear_reason_and_leaves_the_capture(synth_captur
     # a scan of another scene
     other = tmp_path / "other.ply"
     shutil.copy(scan, other)
-    (tmp_path / "other.truth.json").write_text('{"T_object_from_scan": [[1,0,0,0],[0,1,0,0],[0,0,1,0],'
-                                               '[0,0,0,1]], "scene_name": "dog"}')
+    (tmp_path / "other.truth.json").write_text('{"object_from_scan": [[1,0,0,0],[0,1,0,0],[0,0,1,0],'
+                                               '[0,0,0,1]], "scene": "dog"}')
     with pytest.raises(stages.JobInputError, match="scene"):
         stages.prepare({"capture": str(cap), "scan": str(other), "out": str(tmp_path / "o.zarr"),
                         "params": PipelineParams().model_dump()})

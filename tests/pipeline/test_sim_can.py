@@ -46,6 +46,7 @@ def test_can_stages_against_ground_truth(can_store):
     assert al["translation_error_mm"] < 2.0
     assert al["surface_rms_mm"] < 2.0 and al["surface_rms_floor_mm"] <= al["surface_rms_mm"] + 0.05
     assert al["true_surface"] == "scene mesh"
+    assert "truth" not in st.group  # scores only: the truth stays with the simulated capture
     assert al["reprojection_iou"] > 0.85
     assert q["patches_with_data"] >= 0.9 * st.n_patches
     assert q["rms_error"] < q["phong_rms"]

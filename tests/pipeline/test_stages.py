@@ -21,6 +21,8 @@ def test_silhouettes_carving_and_alignment_match_truth(inline_store):
     assert al["reprojection_iou"] > 0.93
     assert al["rotation_error_deg"] < 5.0
     assert al["translation_error_mm"] < 2.0
+    # the truth is scored (through the truth plug-in), never stored: no truth arrays in the BTF store
+    assert "truth" not in BTFStore.open(inline_store).group
 
 
 def test_fit_and_compression_reconstruct_the_observations(inline_store):

@@ -14,7 +14,7 @@ import numpy as np
 
 from lightdome.core.conventions import lamp_direction, object_rotation, patch_frame
 from lightdome.core.shading import local_to_angles
-from lightdome.pipeline.synthetic import can_mesh
+from lightdome.sim.synthetic import can_mesh
 from lightdome.stores.btf import BTFStore
 
 RADIUS, HEIGHT = 30.0, 80.0

@@ -61,3 +61,9 @@ def test_scan_command_writes_ply_and_truth(tmp_path):
     T = np.asarray(truth["scan_from_object"])
     np.testing.assert_allclose(T @ np.asarray(truth["object_from_scan"]), np.eye(4), atol=1e-9)
     np.testing.assert_allclose(T, misalignment(load_scene("can")))
+    # the one documented sidecar that scoring reads (lightdome.models.truth)
+    from lightdome.models.truth import read_scan_truth
+
+    st = read_scan_truth(out)
+    np.testing.assert_allclose(st.T, np.asarray(truth["object_from_scan"]))
+    assert st.scene_name == "can"

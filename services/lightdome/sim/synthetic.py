@@ -1,10 +1,16 @@
-"""A tiny built-in simulated capture for the pipeline's own tests and benchmark.
+"""A tiny simulated capture for the pipeline's stage tests and benchmarks (``write_synthetic``).
 
-It stands in for ``lightdome.sim.direct_capture`` where that is not available: a textured, shiny object
-(an asymmetric "blob" or a "can") on the dome, rendered by ray casting (Open3D) with a Phong-plus-rim
-material (so Phong cannot explain it exactly), cast shadows, noise and background plates; plus a range
-scan of the object in the scanner's frame with the true scan→object transform in a JSON beside the PLY.
-The capture is written with :class:`lightdome.stores.capture.CaptureStore`, following docs/stores.md.
+A textured, shiny object (an asymmetric "blob" or a "can") on the dome, rendered by plain ray casting
+(Open3D) with a Phong-plus-rim material (so Phong cannot explain it exactly), cast shadows, noise and
+background plates, without a platform; plus a range scan of the object in the scanner's frame with the
+true transform beside the PLY (``scan.truth.json``, as ``lightdome sim scan`` writes it) and the true
+masks beside the store (``true_masks.npy``, read by :class:`lightdome.sim.scoring.SimTruth`). The capture
+is written with :class:`lightdome.stores.capture.CaptureStore`, following docs/stores.md.
+
+It is kept beside :mod:`lightdome.sim.direct_capture` (the simulated world's own capture) because the
+pipeline's stage tests and ``bench_pipeline``'s fallback are calibrated on it: an asymmetric shape whose
+rotation the geometry alone fixes, no platform, 16 frames rendered in well under a second, against the
+truth renderer's textured, embossed, super-sampled scenes.
 """
 
 from __future__ import annotations
@@ -83,9 +89,9 @@ def render_views(vertices, faces, camera: PinholeCamera, poses: np.ndarray, *, l
     """Images (N,H,W,3) uint8 and true masks (N,H,W) of the object under poses (N,4) α β γ λ (deg)."""
     import open3d as o3d
 
-    from lightdome.pipeline.geometry import raycast_scene
-
-    scene = raycast_scene(vertices, faces)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
     origin, dirs = camera.pixel_rays()
     H, W = camera.height, camera.width
     rng = np.random.default_rng(seed)
@@ -175,7 +181,7 @@ def write_synthetic(out_dir: str | Path, *, shape: str = "blob", poses: np.ndarr
         images[idx] = im
         true_masks[idx] = mk
     name = scene_name or f"synthetic-{shape}"
-    scene = {"name": name, "shape": shape, "generator": "lightdome.pipeline.synthetic", "seed": seed}
+    scene = {"name": name, "shape": shape, "generator": "lightdome.sim.synthetic", "seed": seed}
     cap_url = str(out / "capture.zarr")
     store = CaptureStore.create(cap_url, n_frames=N, height=height, width=width,
                                 n_backgrounds=len(lambdas),
@@ -204,8 +210,9 @@ def write_synthetic(out_dir: str | Path, *, shape: str = "blob", poses: np.ndarr
     mesh.compute_vertex_normals()
     scan_path = out / "scan.ply"
     o3d.io.write_triangle_mesh(str(scan_path), mesh)
-    truth_path = out / "scan.truth.json"
-    truth_path.write_text(json.dumps({"T_object_from_scan": T.tolist(),
-                                      "description": "x_object = T[:3,:3] @ x_scan + T[:3,3] (mm)"}))
+    truth_path = out / "scan.truth.json"  # what lightdome.sim.scan.write_scan writes
+    truth_path.write_text(json.dumps({"scan_from_object": Ti.tolist(), "object_from_scan": T.tolist(),
+                                      "convention": "p_scan = R @ p_object + t; 4x4 homogeneous, mm",
+                                      "scene": name}))
     return {"capture": cap_url, "scan": str(scan_path), "truth": str(truth_path),
             "true_masks": str(out / "true_masks.npy")}

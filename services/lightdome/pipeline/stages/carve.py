@@ -53,8 +53,7 @@ def carve(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     sil = store.attrs.get("stages", {}).get("silhouettes", {})
     if "silhouette_iou_frames" in sil:
         frames = np.asarray(sil["silhouette_iou_frames"])
-        truth = (np.asarray(store.group["truth/silhouette_masks"][...]) if "truth/silhouette_masks" in store.group
-                 else true_masks_for(ctx.capture, cap, frames))
+        truth = true_masks_for(ctx.capture, cap, frames)  # the same frames, scored again on the refined masks
         if truth is not None:
             store.merge_attr("stages", {"silhouettes": {
                 **sil, "silhouette_iou_raw": sil["silhouette_iou"],

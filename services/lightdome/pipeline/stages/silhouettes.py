@@ -276,7 +276,5 @@ def silhouettes(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     if truth is not None and truth.shape[1:] == masks.shape[1:]:
         figures["silhouette_iou"] = float(np.mean([iou(masks[i], t) for i, t in zip(frames, truth, strict=True)]))
         figures["silhouette_iou_frames"] = frames.tolist()
-        # kept for the carve stage's score of the refined masks (rendering the truth is not free)
-        store.write_array("truth/silhouette_masks", truth, chunks=(1, cam.height, cam.width))
     progress("silhouettes", 1.0, "masks stored")
     return record(store, "silhouettes", t0, figures)

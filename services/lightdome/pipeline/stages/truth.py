@@ -1,74 +1,44 @@
 """Scoring against the simulation's truth (simulated captures only): the scan's true transform, the true
-silhouettes, the true surface and the alignment's errors modulo the shape's symmetries."""
+silhouettes, the true surface and the alignment's errors modulo the shape's symmetries.
+
+The truth comes from the truth plug-in (:func:`lightdome.models.truth.truth_plugin`, the simulated world's
+``lightdome.sim.scoring:SimTruth``); without one there is no truth and no score. Nothing of the truth is
+written to the BTF store: only the scores, in its quality report.
+"""
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 
+from lightdome.models.truth import truth_plugin
 from lightdome.pipeline.geometry import icp_point_to_plane, raycast_scene, rotation_angle, transform
 from lightdome.stores.capture import CaptureStore
 
 
 def scan_truth(scan_path: str) -> dict | None:
-    """The scan's true scan→object transform where the simulator wrote one beside the PLY."""
-    p = Path(scan_path)
-    for cand in (p.with_suffix(".truth.json"), p.with_suffix(".json"), Path(str(p) + ".json"),
-                 p.parent / (p.stem + "_truth.json")):
-        if cand.is_file():
-            try:
-                d = json.loads(cand.read_text())
-            except json.JSONDecodeError:
-                continue
-            for key in ("object_from_scan", "T_object_from_scan", "T_object_scan", "transform", "T", "matrix"):
-                if key in d:
-                    T = np.asarray(d[key], dtype=float)
-                    if T.shape == (4, 4):
-                        return {"T": T, "scene_name": d.get("scene_name") or d.get("scene"),
-                                "path": str(cand)}
-    return None
+    """The scan's true scan→object transform (``<scan stem>.truth.json``, :func:`~lightdome.models.truth.
+    read_scan_truth`) as ``{"T", "scene_name", "path"}``, or None where there is none (or no truth plug-in)."""
+    plugin = truth_plugin()
+    st = plugin.scan_transform(scan_path) if plugin is not None else None
+    return None if st is None else {"T": st.T, "scene_name": st.scene_name, "path": st.path}
 
 
 def true_masks_for(capture_url: str, cap: CaptureStore, frames: np.ndarray) -> np.ndarray | None:
-    """Ground-truth object masks of ``frames`` where the capture is simulated, else None.
-
-    The built-in synthetic capture leaves ``true_masks.npy`` beside the store; a capture of the simulated
-    dome carries its scene in the attributes, and the simulator's truth renderer labels the object pixels.
-    """
-    p = Path(capture_url).parent / "true_masks.npy"
-    if p.is_file():
-        m = np.load(p)
-        return m[frames] if m.shape[0] == cap.n_frames else None
-    scene = cap.attrs.get("scene")
-    if not isinstance(scene, dict) or "shape" not in scene or "camera" not in scene:
+    """Ground-truth object masks of ``frames`` where the capture is simulated, else None (from the truth
+    plug-in, which keeps the last few in memory: the silhouette and carve stages ask for the same frames)."""
+    plugin = truth_plugin()
+    if plugin is None:
         return None
-    try:
-        from lightdome.sim.truth import LABEL_OBJECT, TruthRenderer
-    except ImportError:
-        return None
-    try:
-        renderer = TruthRenderer(scene)
-    except Exception:  # a scene of an older simulator: no truth, no score
-        return None
-    poses = cap.measured_poses()
-    return np.stack([renderer.render_pose(*poses[i]).labels == LABEL_OBJECT for i in frames])
+    return plugin.object_masks(capture_url, cap.attrs, cap.measured_poses(), np.asarray(frames))
 
 
 def true_surface(cap: CaptureStore, T_true: np.ndarray, sv: np.ndarray, sf: np.ndarray):
     """The true object surface in the object frame, for scoring: the simulated scene's exact mesh where
-    the capture carries its scene, else the scan placed by the true transform."""
-    scene = cap.attrs.get("scene")
-    if isinstance(scene, dict) and "shape" in scene:
-        try:
-            from lightdome.sim.scenes import load_scene
-            from lightdome.sim.shapes import build_object_mesh
-
-            m = build_object_mesh(load_scene(scene))
-            return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64), "scene mesh"
-        except Exception:  # a scene of an older simulator: fall back to the scan
-            pass
+    the truth plug-in knows the capture's scene, else the scan placed by the true transform."""
+    plugin = truth_plugin()
+    mesh = plugin.object_mesh(cap.attrs) if plugin is not None else None
+    if mesh is not None:
+        return np.asarray(mesh[0], np.float64), np.asarray(mesh[1], np.int64), "scene mesh"
     return transform(T_true, sv), np.asarray(sf, np.int64), "scan at the true transform"
 
 
