@@ -125,9 +125,9 @@ def register(app: typer.Typer) -> None:
         try:
             cases = None
             if fixed:
-                from lightdome.sim.scenes import load_scene
+                from lightdome.models.truth import require_truth
 
-                cases = fixed_cases(load_scene(scene))
+                cases = fixed_cases(require_truth().scene(scene))
             report = evaluate(str(store), scene, size=size, cases=cases, n_random=random, seed=seed,
                               images_dir=str(out_dir) if out_dir else None,
                               methods={m: METHODS[m] for m in chosen}, truth=truth)

@@ -18,7 +18,8 @@ Two sets of requests:
 
 Each request is rendered by three methods — ``full`` (Phong + interpolated residual eigen-textures, the
 service's default), ``phong`` (``options.model_only``) and ``nearest`` (``options.interpolation=nearest``) —
-and scored against the truth renderer of the scene. Every case also records its *coverage gap*: the angle
+and scored against the truth renderer of the scene, from the truth plug-in
+(:func:`lightdome.models.truth.require_truth`: the simulated world's). Every case also records its *coverage gap*: the angle
 from the requested view and from each lamp to the nearest captured direction (object frame), so that a low
 score can be told apart from a request far outside what was captured.
 """
@@ -34,6 +35,7 @@ import numpy as np
 
 from lightdome.core.conventions import lamp_position, normalize, object_rotation
 from lightdome.models.render_request import RenderRequest
+from lightdome.models.truth import require_truth
 
 from . import output
 from .btfdata import coverage, load_btf
@@ -256,11 +258,9 @@ def evaluate(store: str, scene: str, *, size: int = 384, cases: list[Case] | Non
     ``cases`` defaults to :func:`random_cases` (``n_random``, ``seed``). With ``images_dir`` the render,
     the truth and the error map of every case are written there as PNGs, with ``cases.csv``.
     """
-    from lightdome.sim.scenes import load_scene
-    from lightdome.sim.truth import renderer_for
-
-    sc = load_scene(scene)
-    truth_renderer = renderer_for(sc, renderer=truth)
+    plugin = require_truth()
+    sc = plugin.scene(scene)
+    truth_renderer = plugin.renderer(sc, kind=truth)
     data = load_btf(store)
     captured = Coverage.of(data)
     methods = methods or METHODS

@@ -36,6 +36,7 @@ from lightdome.common.security import install_guard, validate_name
 from lightdome.models.api import document_errors, error_responses, json_body, validation_detail
 from lightdome.models.gateway import AuthCheck, QualityPictures
 from lightdome.models.render_request import RenderRequest
+from lightdome.models.truth import scan_truth_path
 from lightdome.web.settings import BACKENDS, GatewaySettings
 
 log = logging.getLogger("lightdome.web")
@@ -289,7 +290,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
                 return _error(409, f"job {j.get('id')} ({j.get('state')}) is writing object {obj!r}; wait "
                                    "for it or cancel it first")
         scan_path = objects_dir / f"{obj}.scan.ply"
-        truth_path = scan_path.with_suffix(".truth.json")
+        truth_path = scan_truth_path(scan_path)
         kept = await asyncio.to_thread(_set_aside, [scan_path, truth_path])
         try:
             has_scan = await asyncio.to_thread(extract_scan, info["store"], scan_path)
@@ -438,15 +439,15 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
 
 
 def truth_scenes(configured: str | None) -> dict[str, str]:
-    """Scenes ``/api/truth`` renders: name -> the ``--scene`` argument. The built-ins, the scene files shipped
-    with the package (by their absolute path) and the gateway's own ``--scene``; nothing else."""
-    from lightdome.sim.scenes import BUILTINS, SCENE_FILES
+    """Scenes ``/api/truth`` renders: name -> the ``--scene`` argument. The truth plug-in's (the simulator's
+    built-ins and shipped scene files, by their absolute path) and the gateway's own ``--scene``; nothing
+    else. Without a truth plug-in, only the gateway's own."""
+    from lightdome.models.truth import truth_plugin
 
-    out = {name: name for name in BUILTINS}
-    out.update({p.stem: str(p) for p in sorted(SCENE_FILES.glob("*.yaml"))})
-    if configured:
-        out.setdefault(configured, configured)
-    return out
+    plugin = truth_plugin()
+    if plugin is not None:
+        return plugin.scenes(configured)
+    return {configured: configured} if configured else {}
 
 
 def job_request_for(session: dict, out: str, scan: str, params: dict | None) -> dict:
@@ -463,7 +464,7 @@ async def _write_scan_truth(client: httpx.AsyncClient, dome_url: str, scan_path:
     try:
         r = await client.get(f"{dome_url}/v1/scanner/truth", timeout=10)
         if r.status_code == 200:
-            scan_path.with_suffix(".truth.json").write_text(r.text)
+            scan_truth_path(scan_path).write_text(r.text)
         else:
             log.warning("no scan truth from the dome", extra={"fields": {"status": r.status_code}})
     except httpx.HTTPError as exc:
