@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lightdome.core import btf
+from lightdome.core import btf, reflectance
 
 
 def _dirs(M, rng):
@@ -211,8 +211,8 @@ def test_each_patch_keeps_the_diffuse_model_its_observations_follow():
     assert [pc.diffuse for pc in lam] == [0, 0, 0, 0]
     assert lam[0].phong_rms > 3 * both[0].phong_rms  # Lambert cannot follow the coupled patch
     # the shape: 1 facing lamp and camera, darker towards grazing light or view, symmetric in the two
-    assert btf.coupled_diffuse(1.0, 1.0) == 1.0
-    assert btf.coupled_diffuse(0.2, 1.0) == btf.coupled_diffuse(1.0, 0.2) < btf.coupled_diffuse(0.6, 1.0) < 1.0
+    assert reflectance.coupled_diffuse(1.0, 1.0) == 1.0
+    assert reflectance.coupled_diffuse(0.2, 1.0) == reflectance.coupled_diffuse(1.0, 0.2) < reflectance.coupled_diffuse(0.6, 1.0) < 1.0
     with np.testing.assert_raises(ValueError):
         btf.compress_block(Y, W, valid, dirs, diffuse=("oren-nayar",))
 
@@ -240,10 +240,10 @@ def test_each_patch_keeps_the_specular_lobe_its_observations_follow():
     # the lobe: 1 at h = n; across its sharp axis it falls faster than along the other
     tilt = np.deg2rad(10.0)
     hz, hs = np.cos(tilt), np.sin(tilt)
-    across = btf.anisotropic_lobe(hz, hs, 0.0, 16.0, 1)  # h tilted along t: the sharp direction of aniso_t
-    along = btf.anisotropic_lobe(hz, 0.0, hs, 16.0, 1)
-    assert btf.anisotropic_lobe(1.0, 0.0, 0.0, 16.0, 1) == 1.0
-    assert across == pytest.approx(hz ** (btf.ANISO_RATIO * 16.0)) and along == pytest.approx(hz ** 16.0)
+    across = reflectance.anisotropic_lobe(hz, hs, 0.0, 16.0, 1)  # h tilted along t: the sharp direction of aniso_t
+    along = reflectance.anisotropic_lobe(hz, 0.0, hs, 16.0, 1)
+    assert reflectance.anisotropic_lobe(1.0, 0.0, 0.0, 16.0, 1) == 1.0
+    assert across == pytest.approx(hz ** (reflectance.ANISO_RATIO * 16.0)) and along == pytest.approx(hz ** 16.0)
     with pytest.raises(ValueError):
         btf.compress_block(Y, W, valid, dirs, lobes=("ward",))
 
@@ -270,12 +270,12 @@ def test_the_fit_recovers_a_ggx_lobe_and_its_width():
     without = btf.compress_block(Y, W, valid, dirs, max_rank=4, lobes=("phong", "aniso"))
     assert without[0].phong_rms > 4 * got[0].phong_rms and without[1].phong_rms > 4 * got[1].phong_rms
     # the lobe: 1 at n.l = n.v = n.h = 1, narrower for a smaller α; Schlick's Fresnel grows towards grazing
-    assert btf.ggx_lobe(1.0, 1.0, 1.0, 0.2, ggx) == pytest.approx(1.0)
-    assert btf.ggx_lobe(1.0, 1.0, 1.0, 0.2, schlick) == pytest.approx(1.0)
+    assert reflectance.ggx_lobe(1.0, 1.0, 1.0, 0.2, ggx) == pytest.approx(1.0)
+    assert reflectance.ggx_lobe(1.0, 1.0, 1.0, 0.2, schlick) == pytest.approx(1.0)
     nh = np.cos(np.deg2rad(10.0))
-    assert btf.ggx_lobe(nh, 0.9, 0.9, 0.1, ggx) < btf.ggx_lobe(nh, 0.9, 0.9, 0.3, ggx)
-    assert btf.ggx_lobe(1.0, 0.2, 0.2, 0.2, schlick) > 2 * btf.ggx_lobe(1.0, 0.2, 0.2, 0.2, ggx)
-    assert btf.ggx_lobe(0.9, -0.1, 0.5, 0.2, ggx) == 0.0  # lamp below the horizon
+    assert reflectance.ggx_lobe(nh, 0.9, 0.9, 0.1, ggx) < reflectance.ggx_lobe(nh, 0.9, 0.9, 0.3, ggx)
+    assert reflectance.ggx_lobe(1.0, 0.2, 0.2, 0.2, schlick) > 2 * reflectance.ggx_lobe(1.0, 0.2, 0.2, 0.2, ggx)
+    assert reflectance.ggx_lobe(0.9, -0.1, 0.5, 0.2, ggx) == 0.0  # lamp below the horizon
 
 
 def test_a_clipped_ggx_highlight_is_fitted_as_a_lower_bound():
@@ -290,7 +290,7 @@ def test_a_clipped_ggx_highlight_is_fitted_as_a_lower_bound():
     truth = btf.phong_eval(kd[0], ks[0], 0.2, dirs[0], lobe=btf.LOBES.index("ggx"))[None]
     Y = np.minimum(truth + rng.normal(0, 0.5, truth.shape), 255.0)
     nl, rv = btf.phong_terms(dirs)
-    hz, ht, hb = btf._local_half_vector(dirs)
+    hz, ht, hb = reflectance.local_half_vector(dirs)
     per_texel = [np.repeat(a[..., None], T, axis=2) for a in (nl, rv, btf.view_cosines(dirs), hz, ht, hb)]
     sat = Y.max(axis=3) >= 255.0
     assert sat.any()

@@ -95,7 +95,7 @@ def write_store(path: str | Path, *, n_az: int = 12, n_h: int = 4, S: int = 8,
     st.init_arrays(n_patches=P, patch_size=S, n_samples=M, block_size=P, max_rank=K)
     st.write_array("mesh/vertices", verts.astype(np.float32))
     st.write_array("mesh/faces", faces)
-    # "all": patches on each of the five specular lobes in turn (core.btf.LOBES)
+    # "all": patches on each of the five specular lobes in turn (core.reflectance.LOBES)
     lobe = ((np.arange(P) // 2) % 5 if lobes == "all" else np.zeros(P)).astype(np.uint8)
     st.write_block(0, P, {
         "patches/texel_face": fid.reshape(P, S, S), "patches/texel_bary": bary.reshape(P, S, S, 3),
@@ -105,7 +105,7 @@ def write_store(path: str | Path, *, n_az: int = 12, n_h: int = 4, S: int = 8,
         "phong/kd": kd, "phong/ks": ks,
         # GGX patches (lobes 3, 4) hold a width α in phong/p, the others an exponent
         "phong/p": np.where(lobe >= 3, 0.2, pexp).astype(np.float32),
-        # "alternate": every other patch has the coupled diffuse model (core.btf.DIFFUSE_MODELS)
+        # "alternate": every other patch has the coupled diffuse model (core.reflectance.DIFFUSE_MODELS)
         "phong/diffuse": (np.arange(P) % 2 if diffuse == "alternate" else np.zeros(P)).astype(np.uint8),
         "phong/lobe": lobe,
         "pca/mean": np.zeros((P, S, S, 3), np.float16),

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 
 from lightdome.core import interp, shading
-from lightdome.core.btf import (
+from lightdome.core.conventions import normalize
+from lightdome.core.reflectance import (
     anisotropic_lobe,
     coupled_diffuse,
     ggx_lobe,
     half_vector_terms,
     phong_factors_from_cosines,
 )
-from lightdome.core.conventions import normalize
 from lightdome.models.render_request import RenderRequest
 from lightdome.render import engine, kernels
 from lightdome.render.raster import decode_ids, encode_ids
@@ -204,10 +204,8 @@ def test_shepard_coefficients_match_core_interp():
 
 def test_patch_phong_specular_factors_follow_the_lobe_of_each_patch(monkeypatch, rasterizer, cyl, cyl_lobes):
     """Patch Phong (the engine, not the kernel, computes the per-patch factors): a patch on an anisotropic
-    lobe gets core.btf.anisotropic_lobe of the half vector in its frame, a GGX one core.btf.ggx_lobe; Phong patches get max(r·v, 0)^p,
+    lobe gets core.reflectance.anisotropic_lobe of the half vector in its frame, a GGX one ggx_lobe; Phong patches get max(r·v, 0)^p,
     the same as in a store without lobes."""
-    from lightdome.core import btf as btfmath
-
     req = _req([], "none")
     base = _captured(monkeypatch, "shade_pixels", cyl, req, rasterizer)
     args = _captured(monkeypatch, "shade_pixels", cyl_lobes, req, rasterizer)
@@ -227,8 +225,8 @@ def test_patch_phong_specular_factors_follow_the_lobe_of_each_patch(monkeypatch,
             if lobe[p] == 0:
                 assert spec[c, k] == pytest.approx(base[20][c, k], abs=1e-12)
             elif lobe[p] >= 3:
-                want = btfmath.ggx_lobe(h[2], l_loc[2], v_loc[2], cyl_lobes.p_exp[p], int(lobe[p]))
+                want = ggx_lobe(h[2], l_loc[2], v_loc[2], cyl_lobes.p_exp[p], int(lobe[p]))
                 assert spec[c, k] == pytest.approx(float(want), rel=1e-9, abs=1e-12)
             else:
-                want = btfmath.anisotropic_lobe(h[2], h[0], h[1], cyl_lobes.p_exp[p], int(lobe[p]))
+                want = anisotropic_lobe(h[2], h[0], h[1], cyl_lobes.p_exp[p], int(lobe[p]))
                 assert spec[c, k] == pytest.approx(float(want), rel=1e-9, abs=1e-12)

@@ -8,10 +8,10 @@ Shapes used throughout (one patch at a time):
 
 Phong (per texel and channel, p per patch)::
 
-    I = kd · max(n·l, 0) + ks · max(r·v, 0)^p ,   r = mirror of l about n
+    I = kd · max(n·l, 0) · D + ks · S ,   S = max(r·v, 0)^p ,   r = mirror of l about n
 
-or, with the *coupled* diffuse model (one of the candidates a patch may pick), ``kd · max(n·l, 0) ·
-D(n·l, n·v)`` with Ashikhmin–Shirley's coupled-diffuse shape D (:func:`coupled_diffuse`).
+with D = 1 (Lambert) or another diffuse model's shape and S Phong's lobe or another specular lobe (each
+described once, in :mod:`lightdome.core.reflectance`: the candidates a patch may pick).
 
 kd and ks are found by linear least squares for every candidate exponent (and diffuse model) (ks per texel, or one per patch
 shared by its texels); the patch keeps the exponent with the smallest total squared error; optionally
@@ -28,183 +28,27 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .conventions import normalize
+from . import reflectance
+from .reflectance import (
+    DIFFUSE_MODELS,
+    LOBES,
+    Cosines,
+    local_half_vector,
+    phong_terms,
+    view_cosines,
+)
 
 DEFAULT_EXPONENTS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
 DEFAULT_CLAMP = 80.0
 DEFAULT_TOLERANCE = 0.01
-# diffuse models a patch may be fitted with (stored as an index into this tuple, phong/diffuse)
-DIFFUSE_MODELS = ("lambert", "coupled")
-_COUPLED_NORM = 1.0 / (1.0 - 0.5 ** 5) ** 2  # D = 1 facing lamp and camera, so kd keeps Lambert's meaning
-COUPLED_FORMULA = ("D = (1 - (1 - n.l/2)^5) * (1 - (1 - n.v/2)^5) / (1 - 0.5^5)^2, n.l and n.v clipped to "
-                   "[0, 1] (Ashikhmin-Shirley coupled diffuse)")
-
-
-def coupled_diffuse(nl, nv) -> np.ndarray:
-    """Ashikhmin–Shirley's coupled-diffuse shape D = (1 − (1 − n·l/2)⁵)(1 − (1 − n·v/2)⁵), normalised to 1
-    at n·l = n·v = 1 (cosines clipped to [0, 1]).
-
-    A glossy coat (paper, lacquer, plastic) reflects more of the light specularly towards grazing angles,
-    so less of it reaches the diffuse substrate and comes back out: the body darkens towards grazing
-    light *and* view, which Lambert's n·l alone cannot express (it depends on n·v not at all). Fitted as
-    one more candidate per patch, by least squares like the exponent, so a matte patch keeps Lambert.
-    """
-    a = np.clip(np.asarray(nl, np.float64), 0.0, 1.0)
-    b = np.clip(np.asarray(nv, np.float64), 0.0, 1.0)
-    return (1.0 - (1.0 - 0.5 * a) ** 5) * (1.0 - (1.0 - 0.5 * b) ** 5) * _COUPLED_NORM
-
-
-# specular lobes a patch may be fitted with (phong/lobe): Phong's max(r·v, 0)^p, or an anisotropic half-vector
-# lobe max(n·h, 0)^e(h), e = (p_t·h_t² + p_b·h_b²)/(h_t² + h_b²), sharp across one of the patch's tangent
-# axes: "aniso_t" p_t = ANISO_RATIO·p, p_b = p; "aniso_b" the other way round,
-# lobe; or a microfacet GGX lobe (Trowbridge-Reitz D with Smith's G, width alpha in phong/p) without ("ggx") or
-# with ("ggx_schlick") Schlick's Fresnel for a dielectric coat (F0 = GGX_F0)
-LOBES = ("phong", "aniso_t", "aniso_b", "ggx", "ggx_schlick")
-ANISO_RATIO = 4.0
-DEFAULT_ANISO_EXPONENTS = (4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
-GGX_F0 = 0.04
-DEFAULT_GGX_ALPHAS = (0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.25, 0.3, 0.45, 0.7)
-# a GGX lobe replaces the patch's Phong or anisotropic lobe only where it cuts the squared error by 10 %: on
-# the ray-cast can (Ashikhmin-Shirley lobes) the marginal choices (median 4 % less error) extrapolated worse
-# to lamps beyond the captured range (-1.5 dB on three-lamp requests)
-GGX_MARGIN = 0.9
-GGX_MAX_VALUE = 2040.0  # the largest ks of a GGX lobe: a sharp metal highlight's peak lies far above the clip
-LOBE_FORMULA = ("aniso_t/aniso_b: S = max(n.h, 0)^e, h = unit(l + v), e = (p_t*h_t^2 + p_b*h_b^2)/(h_t^2 + h_b^2) "
-                "((p_t + p_b)/2 where h_t = h_b = 0), h_t, h_b the components of h along t' = unit(t - (t.n) n) "
-                "(t = row 0 of patches/frame) and b' = n x t'; aniso_t: p_t = 4 p, p_b = p; aniso_b: p_t = p, "
-                "p_b = 4 p (p = phong/p); ggx/ggx_schlick: S = (a^2/((n.h)^2 (a^2 - 1) + 1))^2 * G1(n.l) * G1(n.v) "
-                "/ n.v * F, a = phong/p, G1(x) = 2x/(x + sqrt(a^2 + (1 - a^2) x^2)), F = 1 (ggx) or "
-                "1 + (1/0.04 - 1)(1 - l.h)^5 (ggx_schlick), l.h = (n.l + n.v)/(2 n.h); S = 0 unless n.l, n.v, "
-                "n.h > 0 (S = 1 at n.l = n.v = n.h = 1)")
-
-
-def anisotropic_lobe(hz, ht, hb, p, lobe: int) -> np.ndarray:
-    """The anisotropic half-vector lobe ``lobe`` (1 aniso_t, 2 aniso_b; :data:`LOBES`) with base exponent
-    ``p`` (a number or an array broadcasting with the rest), from n·h and the components of h along the
-    tangent axes t', b' (docs/stores.md).
-
-    A fibrous or brushed surface (paper fibres, a weave, brushed metal) has a highlight that is narrow
-    across the fibres and long along them; Phong's lobe is round. On the can (fibre highlights with
-    exponents 150 / 30) the lobe cut the leave-one-sample-out error of the fit by 8 % and, fitted with the
-    capture's middle tilt left out, the 6 % darkness Phong predicts there to 1.5 %.
-    """
-    hz = np.asarray(hz, np.float64)
-    ht2 = np.asarray(ht, np.float64) ** 2
-    hb2 = np.asarray(hb, np.float64) ** 2
-    pt, pb = (ANISO_RATIO * p, p) if LOBES[int(lobe)] == "aniso_t" else (p, ANISO_RATIO * p)
-    tang = ht2 + hb2
-    e = np.where(tang > 1e-12, (pt * ht2 + pb * hb2) / np.maximum(tang, 1e-12), 0.5 * (pt + pb))
-    with np.errstate(divide="ignore"):
-        return np.where(hz > 0, np.exp(e * np.log(np.maximum(hz, 1e-300))), 0.0)
-
-
-def ggx_lobe(nh, nl, nv, alpha, lobe: int) -> np.ndarray:
-    """The microfacet lobe ``lobe`` (3 ggx, 4 ggx_schlick; :data:`LOBES`) of width ``alpha`` from n·h, n·l
-    and n·v (docs/stores.md): the GGX (Trowbridge–Reitz) distribution D with Smith's separable shadowing
-    G = G1(n·l)·G1(n·v), as radiance under unit irradiance, D·G·F/(4 n·l n·v)·n·l, normalised to 1 at
-    n·l = n·v = n·h = 1 (so ks is the mirror-direction value, as for Phong); F = 1 for "ggx" (metals: the
-    colour of F0 is in ks), Schlick's F/F0 with F0 = :data:`GGX_F0` (a dielectric coat) for
-    "ggx_schlick", with l·h = (n·l + n·v)/(2 n·h) (h = (l + v)/|l + v|).
-
-    Rough plastic and rough metal highlights (Mitsuba's roughplastic / roughconductor) have GGX's long
-    tails: a Phong lobe fitted to the samples is too broad at the peak and too dim beyond it.
-    """
-    nh = np.asarray(nh, np.float64)
-    nl = np.asarray(nl, np.float64)
-    nv = np.asarray(nv, np.float64)
-    a2 = np.asarray(alpha, np.float64) ** 2
-    ok = (nh > 0) & (nl > 0) & (nv > 0)
-    d = a2 / (nh * nh * (a2 - 1.0) + 1.0)
-    x, y = np.maximum(nl, 1e-12), np.maximum(nv, 1e-12)
-    g = (2.0 * x / (x + np.sqrt(a2 + (1.0 - a2) * x * x))) * (2.0 / (y + np.sqrt(a2 + (1.0 - a2) * y * y)))
-    s = d * d * g
-    if LOBES[int(lobe)] == "ggx_schlick":
-        lh = np.clip((nl + nv) / (2.0 * np.maximum(nh, 1e-12)), 0.0, 1.0)
-        s = s * (1.0 + (1.0 / GGX_F0 - 1.0) * (1.0 - lh) ** 5)
-    return np.where(ok, s, 0.0)
-
-
-def half_vector_terms(l, v, n, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: E741
-    """(n·h, h·t', h·b') for unit light and view vectors ``l``, ``v``, unit normals ``n`` and a tangent
-    reference ``t`` (…, 3) (the patch frame's t): t' = unit(t − (t·n) n), b' = n × t'."""
-    h = normalize(np.asarray(l, np.float64) + np.asarray(v, np.float64))
-    n = np.asarray(n, np.float64)
-    t = np.asarray(t, np.float64)
-    dot = lambda a, b: np.einsum("...i,...i->...", a, b)  # noqa: E731
-    tp = normalize(t - dot(t, n)[..., None] * n)
-    bp = np.cross(n, tp)
-    return dot(n, h), dot(tp, h), dot(bp, h)
+DEFAULT_GGX_ALPHAS = reflectance.family("ggx").widths
 
 
 def specular_term(lobe: int, p: float, rv, hv=None, nl=None, nv=None) -> np.ndarray:
-    """The regressor of ks: max(r·v, 0)^p (lobe 0), :func:`anisotropic_lobe` from ``hv`` = (n·h, h_t,
-    h_b) or :func:`ggx_lobe` from n·h = ``hv[0]``, ``nl`` and ``nv``."""
-    if LOBES[int(lobe)] == "phong":
-        return np.asarray(rv, np.float64) ** p
-    if hv is None:
-        raise ValueError("a half-vector lobe needs the half-vector terms (n·h, h_t, h_b)")
-    if LOBES[int(lobe)].startswith("ggx"):
-        if nl is None or nv is None:
-            raise ValueError("a GGX lobe needs n·l and n·v")
-        return ggx_lobe(hv[0], nl, nv, p, lobe)
-    return anisotropic_lobe(*hv, p, lobe)
-
-
-def unit_from_local(theta_deg, phi_deg) -> np.ndarray:
-    """Unit vector(s) (..., 3) in the patch frame for local (θ, φ) in degrees (n = +z)."""
-    th, ph = np.deg2rad(theta_deg), np.deg2rad(phi_deg)
-    return np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], axis=-1)
-
-
-def phong_terms(dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(max(n·l, 0), max(r·v, 0)) for local directions ``dirs`` (..., 4) in degrees."""
-    dirs = np.asarray(dirs, dtype=np.float64)
-    lv = unit_from_local(dirs[..., 0], dirs[..., 1])
-    vv = unit_from_local(dirs[..., 2], dirs[..., 3])
-    nl = lv[..., 2]
-    # r = 2 (n·l) n - l  with n = z:  (-lx, -ly, lz)
-    rv = -lv[..., 0] * vv[..., 0] - lv[..., 1] * vv[..., 1] + lv[..., 2] * vv[..., 2]
-    return np.maximum(nl, 0.0), np.maximum(rv, 0.0)
-
-
-def phong_factors_from_cosines(nl, nv, lv) -> tuple[np.ndarray, np.ndarray]:
-    """(max(n·l, 0), max(r·v, 0)) from the cosines n·l, n·v and l·v (r = l mirrored about n, so
-    r·v = 2(n·l)(n·v) − l·v): the one Phong formula of the pipeline's fit, the store reader and the
-    renderer."""
-    nl = np.asarray(nl, np.float64)
-    return np.maximum(nl, 0.0), np.maximum(2.0 * nl * nv - lv, 0.0)
-
-
-def texel_phong_factors(position: np.ndarray, normal: np.ndarray, camera: np.ndarray,
-                        lamp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(max(n·l, 0), max(r·v, 0), n·v) at texels with ``position`` and unit ``normal`` (..., 3) for a camera
-    and a point lamp at ``camera``, ``lamp`` (..., 3) in the same (object) frame; r = l mirrored about n.
-    The Phong terms of stores with ``attrs.phong_normals == "texel"`` (n·v for the coupled diffuse)."""
-    v = normalize(np.asarray(camera, np.float64) - position)
-    l = normalize(np.asarray(lamp, np.float64) - position)  # noqa: E741
-    dot = lambda a, b: np.einsum("...i,...i->...", a, b)  # noqa: E731
-    nv = dot(normal, v)
-    return (*phong_factors_from_cosines(dot(normal, l), nv, dot(l, v)), nv)
-
-
-def view_cosines(dirs: np.ndarray) -> np.ndarray:
-    """n·v = cos θv for local directions ``dirs`` (..., 4) in degrees."""
-    return np.cos(np.deg2rad(np.asarray(dirs, np.float64)[..., 2]))
-
-
-def _with_diffuse(nl, nv, diffuse: int):
-    """``nl`` (max(n·l, 0)) times the coupled-diffuse shape for ``diffuse`` = 1; ``nl`` itself for 0."""
-    if DIFFUSE_MODELS[int(diffuse)] == "lambert":
-        return nl
-    if nv is None:
-        raise ValueError("the coupled diffuse model needs n·v: pass terms=(nl, rv, nv)")
-    return nl * coupled_diffuse(nl, nv)
-
-
-def _local_half_vector(dirs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    dirs = np.asarray(dirs, np.float64)
-    h = normalize(unit_from_local(dirs[..., 0], dirs[..., 1]) + unit_from_local(dirs[..., 2], dirs[..., 3]))
-    return h[..., 2], h[..., 0], h[..., 1]
+    """The regressor of ks for the lobe ``lobe`` (:data:`LOBES`) of width ``p``: max(r·v, 0)^p from ``rv``,
+    or a half-vector lobe from ``hv`` = (n·h, h_t, h_b), ``nl`` and ``nv`` (:func:`reflectance.specular`)."""
+    nh, ht, hb = (None, None, None) if hv is None else hv
+    return reflectance.specular(lobe, p, Cosines(nl=nl, rv=rv, nv=nv, nh=nh, ht=ht, hb=hb))
 
 
 def phong_eval(kd: np.ndarray, ks: np.ndarray, p: float, dirs: np.ndarray,
@@ -216,12 +60,12 @@ def phong_eval(kd: np.ndarray, ks: np.ndarray, p: float, dirs: np.ndarray,
     if terms is not None:
         nl0, rv = terms[0], terms[1]
         nv = terms[2] if len(terms) > 2 else None
-        nl = _with_diffuse(nl0, nv, diffuse)
+        nl = reflectance.diffuse_term(diffuse, nl0, nv)
         sp = specular_term(lobe, p, rv, terms[3:6] if len(terms) >= 6 else None, nl0, nv)
         return nl[..., None] * kd[None] + sp[..., None] * ks[None]
     nl0, rv = phong_terms(dirs)
-    nl = _with_diffuse(nl0, view_cosines(dirs), diffuse)
-    sp = specular_term(lobe, p, rv, _local_half_vector(dirs), nl0, view_cosines(dirs))
+    nl = reflectance.diffuse_term(diffuse, nl0, view_cosines(dirs))
+    sp = specular_term(lobe, p, rv, local_half_vector(dirs), nl0, view_cosines(dirs))
     return nl[:, None, None] * kd[None] + sp[:, None, None] * ks[None]
 
 
@@ -278,7 +122,7 @@ def _half_vector_factors(dirs: np.ndarray, terms, T: int) -> tuple[np.ndarray, n
             raise ValueError("an anisotropic lobe needs terms = (nl, rv, nv, n·h, h_t, h_b)")
         return tuple(np.ascontiguousarray(np.asarray(t, np.float64).transpose(0, 2, 1)) for t in terms[3:6])
     B, M = np.shape(dirs)[:2]
-    return tuple(np.broadcast_to(c[:, None, :], (B, T, M)) for c in _local_half_vector(dirs))
+    return tuple(np.broadcast_to(c[:, None, :], (B, T, M)) for c in local_half_vector(dirs))
 
 
 def fit_phong_batch(Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray, rvt: np.ndarray, exponents=DEFAULT_EXPONENTS,
@@ -495,7 +339,7 @@ def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                    measure: str = "energy", terms: tuple[np.ndarray, np.ndarray] | None = None,
                    ks_per: str = "texel", refit_outliers: bool = True,
                    diffuse: tuple[str, ...] = ("lambert",), lobes: tuple[str, ...] = ("phong",),
-                   aniso_exponents=DEFAULT_ANISO_EXPONENTS, ggx_alphas=DEFAULT_GGX_ALPHAS) -> PatchCompression:
+                   widths: dict[str, tuple[float, ...]] | None = None) -> PatchCompression:
     """Phong fit, clamp and PCA of one patch; also the ranks without clamping and with PCA alone.
 
     ``Y`` (M, T, C), ``W`` (M, T) texel observed, ``valid`` (M,) the sample counts for this patch,
@@ -506,8 +350,7 @@ def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                           np.asarray(dirs)[None], clamp=clamp, tolerance=tolerance, max_rank=max_rank,
                           exponents=exponents, measure=measure,
                           terms=None if terms is None else tuple(t[None] for t in terms), ks_per=ks_per,
-                          refit_outliers=refit_outliers, diffuse=diffuse, lobes=lobes,
-                          aniso_exponents=aniso_exponents, ggx_alphas=ggx_alphas)[0]
+                          refit_outliers=refit_outliers, diffuse=diffuse, lobes=lobes, widths=widths)[0]
 
 
 def _adopt(better: np.ndarray, candidate: tuple, current: tuple) -> tuple:
@@ -523,7 +366,7 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                    measure: str = "energy", terms: tuple[np.ndarray, np.ndarray] | None = None,
                    ks_per: str = "texel", refit_outliers: bool = True,
                    diffuse: tuple[str, ...] = ("lambert",), lobes: tuple[str, ...] = ("phong",),
-                   aniso_exponents=DEFAULT_ANISO_EXPONENTS, ggx_alphas=DEFAULT_GGX_ALPHAS) -> list[PatchCompression]:
+                   widths: dict[str, tuple[float, ...]] | None = None) -> list[PatchCompression]:
     """:func:`compress_patch` for B patches: ``Y`` (B, M, T, C), ``W`` (B, M, T), ``valid`` (B, M),
     ``dirs`` (B, M, 4), ``terms`` (B, M, T) each (nl, rv and, for the coupled diffuse, nv). The Phong fits
     run on the whole block at once; the PCA per patch. Patches without a valid sample get an empty
@@ -531,11 +374,11 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
 
     ``diffuse``: the candidate diffuse models (names of :data:`DIFFUSE_MODELS`); each patch keeps the one
     whose best exponent gives the smaller squared error, the first on a tie (so ("lambert",) is plain
-    Phong, the paper's model). ``lobes``: "phong" (always) and, with "aniso", the two anisotropic
-    half-vector lobes of :data:`LOBES` at each of ``aniso_exponents``, tried with the patch's diffuse
-    model; they need the half-vector terms, ``terms`` = (nl, rv, nv, n·h, h_t, h_b), or ``dirs``; with
-    "ggx", the microfacet lobes "ggx" and "ggx_schlick" (:func:`ggx_lobe`) at each of ``ggx_alphas``
-    likewise (from n·l, n·v and n·h)."""
+    Phong, the paper's model). ``lobes``: the families of :data:`reflectance.FAMILIES` to try, "phong"
+    always; each other family's lobes (``"aniso"``: aniso_t and aniso_b, ``"ggx"``: ggx and ggx_schlick) at
+    each of its widths (``widths[family]``, default :attr:`reflectance.Family.widths`), in registry order,
+    with the patch's diffuse model and the family's rules (bound on ks, margin, censoring); the half-vector
+    lobes need ``terms`` = (nl, rv, nv, n·h, h_t, h_b), or ``dirs``."""
     Y = np.asarray(Y)
     B, M, T, C = Y.shape
     valid = np.asarray(valid, dtype=bool)
@@ -554,7 +397,7 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     kd = ks = None
     p = best_sse = np.zeros(B)
     model = np.full(B, models[0], np.int64)
-    regressors = {mi: _with_diffuse(nl_lambert, nvt, mi) for mi in models}  # kd's, per diffuse model
+    regressors = {mi: reflectance.diffuse_term(mi, nl_lambert, nvt) for mi in models}  # kd's, per model
     for mi in models:
         kd_m, ks_m, p_m, sse_m = fit_phong_batch(Yt, Wt, regressors[mi], rvt, exponents, ks_per=ks_per)
         if kd is None:
@@ -567,29 +410,26 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
         model = np.where(better, mi, model)
     # each patch's own diffuse regressor from here on (prediction, refit, PCA)
     nlt = nl_lambert
-    for mi in set(model.tolist()) - {0}:
+    for mi in set(model.tolist()) - {reflectance.diffuse_index("lambert")}:
         nlt = np.where((model == mi)[:, None, None], regressors[mi], nlt)
     lobe = np.zeros(B, np.int64)
     spec = rvt ** p[:, None, None]  # (B, T, M) each patch's specular regressor
-    bad = set(lobes) - {"phong", "aniso", "ggx"}
+    names = reflectance.FAMILY_NAMES
+    bad = set(lobes) - set(names)
     if bad:
-        raise ValueError(f"lobes must be among 'phong', 'aniso' and 'ggx', not {sorted(bad)}")
-    if "aniso" in lobes or "ggx" in lobes:
-        hv = _half_vector_factors(dirs, terms, T)
-    for li, pa in [(li, pa) for li in (1, 2) for pa in aniso_exponents] if "aniso" in lobes else []:
-        S = anisotropic_lobe(*hv, float(pa), li)
-        kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, Wt, nlt, S, (1.0,), ks_per=ks_per)
-        better = sse_m < best_sse - 1e-9 * np.maximum(best_sse, 1.0)
-        if better.any():
-            kd, ks, p, best_sse, lobe, spec = _adopt(better, (kd_m, ks_m, float(pa), sse_m, li, S),
-                                                     (kd, ks, p, best_sse, lobe, spec))
+        raise ValueError(f"lobes must be among {', '.join(map(repr, names[:-1]))} and {names[-1]!r}, "
+                         f"not {sorted(bad)}")
+    families = [f for f in reflectance.FAMILIES[1:] if f.name in lobes]  # [0] is Phong's, fitted above
+    needs = {n for f in families for li in f.members for n in reflectance.lobe(li).needs}
+    hv = _half_vector_factors(dirs, terms, T) if needs & {"nh", "ht", "hb"} else (None, None, None)
+    cos = Cosines(nl=nl_lambert, rv=rvt, nv=nvt, nh=hv[0], ht=hv[1], hb=hv[2])
 
     def predict(kd, ks, nlt, spec):
         return nlt[:, :, None, :] * kd[..., None] + spec[:, :, None, :] * ks[..., None]
 
-    # clipped observations (terms[6], from the extraction) are lower bounds: a GGX lobe is fitted without
-    # them and scored with them censored (only a prediction below the clipped value is an error), against
-    # the other lobes scored the same way
+    # clipped observations (terms[6], from the extraction) are lower bounds: a censored family's lobe (GGX)
+    # is fitted without them and scored with them censored (only a prediction below the clipped value is
+    # an error), against the other lobes scored the same way
     sat = None
     if terms is not None and len(terms) > 6:
         sat = np.ascontiguousarray(np.asarray(terms[6], bool).transpose(0, 2, 1)) & Wt
@@ -600,38 +440,44 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
         err = np.where(sat[:, :, None, :], np.maximum(err, 0.0), err)
         return np.sum(np.where(Wt[:, :, None, :], err * err, 0.0), axis=(1, 2, 3))
 
-    if "ggx" in lobes:
-        if nvt is None:
-            raise ValueError("a GGX lobe needs terms = (nl, rv, nv, n·h, h_t, h_b)")
-        score = best_sse if sat is None else censored_sse(kd, ks, spec)
-        for li in (LOBES.index("ggx"), LOBES.index("ggx_schlick")):
-            for a in ggx_alphas:
-                S = ggx_lobe(hv[0], nl_lambert, nvt, float(a), li)
-                kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, Wt if sat is None else Wt & ~sat, nlt, S, (1.0,),
-                                                       max_value=GGX_MAX_VALUE, ks_per=ks_per)
-                if sat is not None:
+    widths = widths or {}
+    for fam in families:
+        censor = fam.censored and sat is not None
+        score = censored_sse(kd, ks, spec) if censor else best_sse
+        for li in fam.members:
+            for w in widths.get(fam.name, fam.widths):
+                S = reflectance.specular(li, float(w), cos)
+                kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, Wt & ~sat if censor else Wt, nlt, S, (1.0,),
+                                                       max_value=fam.max_value, ks_per=ks_per)
+                if censor:
                     sse_m = censored_sse(kd_m, ks_m, S)
-                # against another lobe GGX must win by GGX_MARGIN, among GGX widths the smaller error wins
-                bar = np.where(lobe >= LOBES.index("ggx"), score, GGX_MARGIN * score)
+                # against another family's lobe it must win by its margin, among its own the smaller error
+                bar = score if fam.margin is None else np.where(np.isin(lobe, fam.members), score,
+                                                                 fam.margin * score)
                 better = sse_m < bar - 1e-9 * np.maximum(bar, 1.0)
                 if better.any():
-                    kd, ks, p, score, lobe, spec = _adopt(better, (kd_m, ks_m, float(a), sse_m, li, S),
+                    kd, ks, p, score, lobe, spec = _adopt(better, (kd_m, ks_m, float(w), sse_m, li, S),
                                                           (kd, ks, p, score, lobe, spec))
+        if not censor:
+            best_sse = score
 
     mask = Wt[:, :, None, :]
     pred = predict(kd, ks, nlt, spec)
-    # a GGX patch's prediction above a clipped observation is no error (the residual there is zero)
-    cens = None if sat is None else (sat & (lobe >= LOBES.index("ggx"))[:, None, None])[:, :, None, :]
+    # a censored lobe's prediction above a clipped observation is no error (the residual there is zero)
+    fams = [reflectance.family_of(i) for i in range(len(LOBES))]
+    censored = np.array([f.censored for f in fams])
+    cens = None if sat is None else (sat & censored[lobe][:, None, None])[:, :, None, :]
     R0 = np.where(mask, Yt - pred, 0.0)  # plain least squares, for the "no clamp" figure
     if cens is not None:
         R0 = np.where(cens & (R0 < 0), 0.0, R0)
     if clamp is not None and refit_outliers:
         # residuals beyond the clamp are errors, not appearance: refit Phong without them, where enough
         # entries remain (at least half of the observed ones); Phong patches choose their exponent again,
-        # anisotropic ones keep lobe and exponent
+        # others keep lobe and width (Family.refit: anisotropic ones refit kd and ks, GGX keeps its fit)
         inl = Wt & (np.abs(R0).max(axis=2) <= clamp)
         refit = inl.sum(axis=(1, 2)) >= 0.5 * Wt.sum(axis=(1, 2))
-        r_ph, r_an = refit & (lobe == 0), refit & (lobe != 0) & (lobe < LOBES.index("ggx"))  # GGX keeps its fit
+        mode = np.array([f.refit for f in fams])[lobe]
+        r_ph, r_an = refit & (mode == "exponent"), refit & (mode == "coefficients")
         if r_ph.any():
             kd2, ks2, p2, _ = fit_phong_batch(Yt[r_ph], inl[r_ph], nlt[r_ph], rvt[r_ph], exponents,
                                               bound_mask=Wt[r_ph], ks_per=ks_per)
@@ -695,12 +541,12 @@ def reconstruct(kd, ks, p, dirs, basis, coeffs, mean=None, terms=None, diffuse: 
     if terms is None:
         nl, rv = phong_terms(dirs2)
         extra = (slice(None),) + (None,) * kd.ndim
-        sp = specular_term(lobe, p, rv, _local_half_vector(dirs2), nl, view_cosines(dirs2))[extra]
-        nl = _with_diffuse(nl, view_cosines(dirs2), diffuse)[extra]
+        sp = specular_term(lobe, p, rv, local_half_vector(dirs2), nl, view_cosines(dirs2))[extra]
+        nl = reflectance.diffuse_term(diffuse, nl, view_cosines(dirs2))[extra]
     else:
         t3 = [np.asarray(t, np.float64)[..., None] for t in terms]
         nv = t3[2] if len(t3) > 2 else None
-        nl = _with_diffuse(t3[0], nv, diffuse)
+        nl = reflectance.diffuse_term(diffuse, t3[0], nv)
         sp = specular_term(lobe, p, t3[1], t3[3:6] if len(t3) >= 6 else None, t3[0], nv)
     out = nl * kd[None] + sp * ks[None]
     basis = np.asarray(basis, np.float64)

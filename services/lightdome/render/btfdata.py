@@ -42,8 +42,8 @@ class BTFData:
     kd: np.ndarray  # (P, S, S, 3) float32
     ks: np.ndarray
     p_exp: np.ndarray  # (P,)
-    diffuse: np.ndarray  # (P,) int64: each patch's diffuse model (core.btf.DIFFUSE_MODELS; 0 Lambert)
-    lobe: np.ndarray  # (P,) int64: each patch's specular lobe (core.btf.LOBES; 0 Phong)
+    diffuse: np.ndarray  # (P,) int64: each patch's diffuse model (core.reflectance.DIFFUSE_MODELS)
+    lobe: np.ndarray  # (P,) int64: each patch's specular lobe (core.reflectance.LOBES)
     mean: np.ndarray  # (P, S, S, 3) float32
     basis: np.ndarray  # (P, K, S, S, 3) float32
     rank: np.ndarray  # (P,)

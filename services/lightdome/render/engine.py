@@ -26,8 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lightdome.core import btf as btfmath
-from lightdome.core import interp, shading
+from lightdome.core import interp, reflectance, shading
 from lightdome.core.camera import PinholeCamera
 from lightdome.core.conventions import normalize
 from lightdome.core.deform import deform_points
@@ -42,6 +41,7 @@ from .raster import Rasterizer
 GRID_SLACK = 1.0
 # Residual textures fade out as the lamp reaches the patch's horizon (there is no captured data beyond).
 HORIZON_FADE = 0.05
+LAMBERT, PHONG = reflectance.diffuse_index("lambert"), reflectance.index("phong")  # the plain models
 
 
 class RenderInputError(ValueError):
@@ -231,21 +231,19 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     v_loc = np.einsum("pij,pj->pi", frames, vdir)
     v_loc_l = np.broadcast_to(v_loc[:, None], l_loc.shape)
     nl, rv = shading.phong_factors(l_loc, v_loc_l)  # (Pv, L)
-    coupled = data.diffuse[vis] == 1
-    if coupled.any():  # per-patch Phong: the coupled diffuse model's shape at the patch centre
-        nl = np.where(coupled[:, None], nl * btfmath.coupled_diffuse(nl, v_loc_l[..., 2]), nl)
+    models = data.diffuse[vis]
+    # per-patch Phong: each diffuse model's shape at the patch centre (core.reflectance)
+    for mi in set(models.tolist()) - {LAMBERT}:
+        nl = np.where((models == mi)[:, None], reflectance.diffuse_term(mi, nl, v_loc_l[..., 2]), nl)
     spec = rv ** data.p_exp[vis][:, None]
     lobes = data.lobe[vis]
-    if lobes.any():  # per-patch Phong: the half-vector lobes (anisotropic, GGX) in the patch frame
+    if (lobes != PHONG).any():  # per-patch Phong: the other lobes (anisotropic, GGX) in the patch frame
         h = normalize(l_loc + v_loc_l)
-        for li in set(lobes.tolist()) - {0}:
+        for li in set(lobes.tolist()) - {PHONG}:
             sel = lobes == li
-            if btfmath.LOBES[li].startswith("ggx"):
-                spec[sel] = btfmath.ggx_lobe(h[sel, :, 2], l_loc[sel, :, 2], v_loc_l[sel, :, 2],
-                                             data.p_exp[vis][sel][:, None], li)
-            else:
-                spec[sel] = btfmath.anisotropic_lobe(h[sel, :, 2], h[sel, :, 0], h[sel, :, 1],
-                                                     data.p_exp[vis][sel][:, None], li)
+            cos = reflectance.Cosines(nl=l_loc[sel, :, 2], rv=rv[sel], nv=v_loc_l[sel, :, 2], nh=h[sel, :, 2],
+                                      ht=h[sel, :, 0], hb=h[sel, :, 1])
+            spec[sel] = reflectance.specular(li, data.p_exp[vis][sel][:, None], cos)
     if req.options.model_only:
         coef = np.zeros((len(vis), L, 0))
     else:

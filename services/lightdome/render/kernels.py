@@ -11,6 +11,12 @@ The kernels are single-threaded and release the GIL (``nogil``): the service's c
 them in parallel threads, and no numba threading layer (whose default one is not thread-safe) is
 involved. Compiled code is cached on disk (``cache=True``; ``NUMBA_CACHE_DIR`` moves the cache), so only
 the first render after an install pays the compilation (a few seconds).
+
+The reflectance models (:mod:`lightdome.core.reflectance`) are compiled in: their store indices and
+constants are module-level globals taken from the registry, which numba freezes as compile-time
+constants (no copied numbers). numba's disk cache does not notice a change of another module's value,
+so :func:`_check_cache` compares what the cache was compiled with against the registry at import and
+drops the stale cache (tests/render/test_reflectance.py evaluates every lobe both ways).
 """
 
 from __future__ import annotations
@@ -19,6 +25,9 @@ import math
 
 import numpy as np
 from numba import njit
+from numba.core.dispatcher import Dispatcher
+
+from lightdome.core import reflectance
 
 # flag bits of :func:`pixel_surface`
 NOT_FINITE = 1  # degenerate face: no hit point (the pixel stays background)
@@ -28,10 +37,20 @@ BACK = 4  # the pixel sees the back of its patch (face and patch both turn away 
 # light kinds and falloff codes of :func:`shade_pixels`
 DISTANT, POINT = 0, 1
 FALLOFF_CODES = {"none": 0, "inverse": 1, "inverse_square": 2}
-COUPLED_NORM = 1.0 / (1.0 - 0.5 ** 5) ** 2  # core.btf._COUPLED_NORM
-ANISO_RATIO = 4.0  # core.btf.ANISO_RATIO
-GGX, GGX_SCHLICK = 3, 4  # core.btf.LOBES
-GGX_F0 = 0.04  # core.btf.GGX_F0
+
+# the reflectance models' store indices and constants (core.reflectance), compile-time constants here
+DIFFUSE_LAMBERT = reflectance.diffuse_index("lambert")
+DIFFUSE_COUPLED = reflectance.diffuse_index("coupled")
+LOBE_PHONG = reflectance.index("phong")
+LOBE_ANISO_T = reflectance.index("aniso_t")
+LOBE_ANISO_B = reflectance.index("aniso_b")
+LOBE_GGX = reflectance.index("ggx")
+LOBE_GGX_SCHLICK = reflectance.index("ggx_schlick")
+COUPLED_NORM = reflectance.COUPLED_NORM
+ANISO_RATIO = reflectance.ANISO_RATIO
+GGX_F0 = reflectance.GGX_F0
+MODEL_CONSTANTS = (DIFFUSE_LAMBERT, DIFFUSE_COUPLED, LOBE_PHONG, LOBE_ANISO_T, LOBE_ANISO_B, LOBE_GGX,
+                   LOBE_GGX_SCHLICK, COUPLED_NORM, ANISO_RATIO, GGX_F0)
 
 
 @njit(cache=True, nogil=True)
@@ -186,7 +205,7 @@ def shadow_rays(x, normal, kind, lvec, eps):
 
 @njit(cache=True, nogil=True)
 def _coupled(nl, nv):
-    """core.btf.coupled_diffuse for one pair of cosines."""
+    """core.reflectance.coupled_diffuse for one pair of cosines."""
     a = min(max(nl, 0.0), 1.0)
     b = min(max(nv, 0.0), 1.0)
     return (1.0 - (1.0 - 0.5 * a) ** 5) * (1.0 - (1.0 - 0.5 * b) ** 5) * COUPLED_NORM
@@ -194,7 +213,8 @@ def _coupled(nl, nv):
 
 @njit(cache=True, nogil=True)
 def _aniso(h0, h1, h2, n0, n1, n2, t0, t1, t2, p, lobe):
-    """core.btf.anisotropic_lobe for one (unnormalised) half vector, unit normal and tangent reference."""
+    """core.reflectance.anisotropic_lobe for one (unnormalised) half vector, unit normal and tangent
+    reference."""
     h0, h1, h2 = _unit(h0, h1, h2)
     hz = h0 * n0 + h1 * n1 + h2 * n2
     if hz <= 0.0:
@@ -204,7 +224,7 @@ def _aniso(h0, h1, h2, n0, n1, n2, t0, t1, t2, p, lobe):
     b0, b1, b2 = _cross(n0, n1, n2, a0, a1, a2)
     ht = h0 * a0 + h1 * a1 + h2 * a2
     hb = h0 * b0 + h1 * b1 + h2 * b2
-    pt, pb = (ANISO_RATIO * p, p) if lobe == 1 else (p, ANISO_RATIO * p)
+    pt, pb = (ANISO_RATIO * p, p) if lobe == LOBE_ANISO_T else (p, ANISO_RATIO * p)
     tang = ht * ht + hb * hb
     e = (pt * ht * ht + pb * hb * hb) / tang if tang > 1e-12 else 0.5 * (pt + pb)
     return math.exp(e * math.log(hz))
@@ -212,17 +232,48 @@ def _aniso(h0, h1, h2, n0, n1, n2, t0, t1, t2, p, lobe):
 
 @njit(cache=True, nogil=True)
 def _ggx(nh, nl, nv, alpha, lobe):
-    """core.btf.ggx_lobe for one n·h, n·l, n·v."""
+    """core.reflectance.ggx_lobe for one n·h, n·l, n·v."""
     if nh <= 0.0 or nl <= 0.0 or nv <= 0.0:
         return 0.0
     a2 = alpha * alpha
     d = a2 / (nh * nh * (a2 - 1.0) + 1.0)
     g = (2.0 * nl / (nl + math.sqrt(a2 + (1.0 - a2) * nl * nl))) * (2.0 / (nv + math.sqrt(a2 + (1.0 - a2) * nv * nv)))
     s = d * d * g
-    if lobe == GGX_SCHLICK:
+    if lobe == LOBE_GGX_SCHLICK:
         lh = min(max((nl + nv) / (2.0 * nh), 0.0), 1.0)
         s *= 1.0 + (1.0 / GGX_F0 - 1.0) * (1.0 - lh) ** 5
     return s
+
+
+@njit(cache=True, nogil=True)
+def diffuse_shape(model, nl, nv):
+    """The shape D of the diffuse model ``model`` (core.reflectance.DIFFUSE_MODELS) for max(n·l, 0) and n·v:
+    the diffuse regressor is max(n·l, 0)·D. A new diffuse model adds its branch here."""
+    if model == DIFFUSE_COUPLED:
+        return _coupled(nl, nv)
+    return 1.0
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def specular_lobe(lobe, width, lx0, lx1, lx2, vx0, vx1, vx2, tn0, tn1, tn2, t0, t1, t2, nl, nv, rv):
+    """S of the lobe ``lobe`` (core.reflectance.LOBES) of width ``width`` for unit lamp and view directions
+    l, v, unit normal n, tangent reference t, max(n·l, 0), n·v and r·v (not clamped). A new lobe adds its
+    branch here (and its function above)."""
+    if lobe == LOBE_PHONG:
+        return math.pow(rv, width) if rv > 0.0 else 0.0
+    if lobe == LOBE_GGX or lobe == LOBE_GGX_SCHLICK:
+        h0, h1, h2 = _unit(lx0 + vx0, lx1 + vx1, lx2 + vx2)
+        return _ggx(h0 * tn0 + h1 * tn1 + h2 * tn2, nl, nv, width, lobe)
+    if lobe == LOBE_ANISO_T or lobe == LOBE_ANISO_B:
+        return _aniso(lx0 + vx0, lx1 + vx1, lx2 + vx2, tn0, tn1, tn2, t0, t1, t2, width, lobe)
+    return 0.0
+
+
+@njit(cache=True, nogil=True)
+def _compiled_constants():
+    """The model constants this module's cached machine code was compiled with (see _check_cache)."""
+    return (DIFFUSE_LAMBERT, DIFFUSE_COUPLED, LOBE_PHONG, LOBE_ANISO_T, LOBE_ANISO_B, LOBE_GGX,
+            LOBE_GGX_SCHLICK, COUPLED_NORM, ANISO_RATIO, GGX_F0)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -237,9 +288,9 @@ def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_o
     a dozen scattered ones) —, the residual ``mean + Σ_k c_k E_k`` (``coef`` (C, L, K) per (patch, side)
     ``code`` and lamp, faded by ``fade`` (C, L) at the horizon), plus Phong: per patch (``nl_patch``,
     ``spec_patch`` (C, L), the diffuse model included) or, for ``texel_phong`` stores, per pixel with
-    the interpolated texel normal, the patch's ``diffuse`` model (P,) (1: coupled, core.btf) and its
-    specular ``lobe`` (P,) (0 Phong; 1, 2 anisotropic about ``t_ref`` (C, 3), the (deformed) patch frame's t;
-    3, 4 GGX)
+    the interpolated texel normal, the patch's ``diffuse`` model (P,) (:func:`diffuse_shape`) and its
+    specular ``lobe`` (P,) (:func:`specular_lobe`; the anisotropic ones about ``t_ref`` (C, 3), the
+    (deformed) patch frame's t)
     (deformed: turned by the patch's normal map ``cof`` and the smallest rotation from the rest to the
     deformed vertex normal), times falloff · intensity · colour (``lcol``) · ``shadow`` (N, L); 8-bit
     units in, 1.0 = 255 out.
@@ -332,16 +383,10 @@ def shade_pixels(out, pix, patch, code, ij, x_def, bary, face, flags, S, texel_o
                 nl = tn0 * lx0 + tn1 * lx1 + tn2 * lx2
                 rv = 2.0 * nl * nv - (lx0 * vx0 + lx1 * vx1 + lx2 * vx2)
                 nl = max(nl, 0.0)
-                if lobe[p] == 0:
-                    sp = math.pow(rv, p_exp[p]) if rv > 0.0 else 0.0
-                elif lobe[p] >= GGX:
-                    h0, h1, h2 = _unit(lx0 + vx0, lx1 + vx1, lx2 + vx2)
-                    sp = _ggx(h0 * tn0 + h1 * tn1 + h2 * tn2, nl, nv, p_exp[p], lobe[p])
-                else:
-                    sp = _aniso(lx0 + vx0, lx1 + vx1, lx2 + vx2, tn0, tn1, tn2, t_ref[c, 0], t_ref[c, 1],
-                                t_ref[c, 2], p_exp[p], lobe[p])
-                if diffuse[p] == 1:
-                    nl *= _coupled(nl, nv)
+                sp = specular_lobe(lobe[p], p_exp[p], lx0, lx1, lx2, vx0, vx1, vx2, tn0, tn1, tn2, t_ref[c, 0],
+                                   t_ref[c, 1], t_ref[c, 2], nl, nv, rv)
+                if diffuse[p] != DIFFUSE_LAMBERT:
+                    nl *= diffuse_shape(diffuse[p], nl, nv)
             else:
                 nl = nl_patch[c, l]
                 sp = spec_patch[c, l]
@@ -419,3 +464,17 @@ def shepard_coefficients(embedded, valid, coeffs, vis, query, k, kmax, eps):
                 for q in range(kmax):
                     out[ci, li, q] /= wsum
     return out
+
+
+def _check_cache() -> None:
+    """Drop this module's disk cache if it was compiled with other model constants than the registry's
+    (numba keys the cache on this file alone): the kernels then compile afresh, with today's."""
+    if _compiled_constants() == MODEL_CONSTANTS:
+        return
+    for f in list(globals().values()):
+        if isinstance(f, Dispatcher) and f is not _compiled_constants:
+            f._cache.flush()  # nothing is loaded yet: each kernel compiles on its first call and saves anew
+    _compiled_constants.recompile()  # flushes its own entry too
+
+
+_check_cache()

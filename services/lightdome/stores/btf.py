@@ -17,9 +17,10 @@ from functools import cached_property
 import numpy as np
 import zarr
 
-from lightdome.core.btf import half_vector_terms, texel_phong_factors
+from lightdome.core import reflectance
 from lightdome.core.btf import reconstruct as _reconstruct
 from lightdome.core.conventions import normalize
+from lightdome.core.reflectance import half_vector_terms, texel_phong_factors
 from lightdome.stores import damage
 from lightdome.stores.capture import software_versions
 from lightdome.stores.damage import DamagedStore  # noqa: F401 (re-exported)
@@ -417,22 +418,24 @@ class BTFStore:
 
     @cached_property
     def phong(self) -> dict[str, np.ndarray]:
-        """kd, ks (P,S,S,3), p (P,) and diffuse (P,): each patch's diffuse model, an index into
-        ``lightdome.core.btf.DIFFUSE_MODELS`` (0, Lambert, for stores written before it existed)."""
+        """kd, ks (P,S,S,3), p (P,), diffuse and lobe (P,): each patch's diffuse model and specular lobe
+        (:meth:`diffuse_models`, :meth:`lobes`)."""
         return {"kd": self._a("phong/kd"), "ks": self._a("phong/ks"), "p": self._a("phong/p"),
                 "diffuse": self.diffuse_models(), "lobe": self.lobes()}
 
     def lobes(self) -> np.ndarray:
-        """(P,) int: each patch's specular lobe, an index into ``lightdome.core.btf.LOBES`` (all Phong in
-        stores without ``phong/lobe``)."""
+        """(P,) int: each patch's specular lobe, an index into ``lightdome.core.reflectance.LOBES`` (mapped
+        through the names the store recorded, ``attrs.lobes``; all Phong in stores without ``phong/lobe``)."""
         if self.has("phong/lobe"):
-            return self._a("phong/lobe").astype(np.int64)
+            return reflectance.stored_indices(self._a("phong/lobe"), self.attrs.get("lobes"), "specular")
         return np.zeros(self.n_patches, np.int64)
 
     def diffuse_models(self) -> np.ndarray:
-        """(P,) int: each patch's diffuse model (all Lambert in stores without ``phong/diffuse``)."""
+        """(P,) int: each patch's diffuse model, an index into ``lightdome.core.reflectance.DIFFUSE_MODELS``
+        (through ``attrs.diffuse_models``; all Lambert in stores without ``phong/diffuse``)."""
         if self.has("phong/diffuse"):
-            return self._a("phong/diffuse").astype(np.int64)
+            return reflectance.stored_indices(self._a("phong/diffuse"), self.attrs.get("diffuse_models"),
+                                              "diffuse")
         return np.zeros(self.n_patches, np.int64)
 
     @cached_property
@@ -456,8 +459,10 @@ class BTFStore:
         kd = np.asarray(self._a("phong/kd", p), np.float32)
         ks = np.asarray(self._a("phong/ks", p), np.float32)
         pe = float(g["phong/p"][p])
-        diffuse = int(g["phong/diffuse"][p]) if "phong/diffuse" in g else 0
-        lobe = int(g["phong/lobe"][p]) if "phong/lobe" in g else 0
+        diffuse = int(reflectance.stored_indices(g["phong/diffuse"][p], self.attrs.get("diffuse_models"),
+                                                  "diffuse")) if "phong/diffuse" in g else 0
+        lobe = int(reflectance.stored_indices(g["phong/lobe"][p], self.attrs.get("lobes"),
+                                              "specular")) if "phong/lobe" in g else 0
         mean = np.asarray(self._a("pca/mean", p), dtype=np.float64)
         basis = np.asarray(self._a("pca/basis", p)[:k], dtype=np.float64)
         dirs = np.asarray(self._a("samples/dirs", p)[m], np.float32)

@@ -9,6 +9,7 @@ import time
 import numpy as np
 
 from lightdome.core import btf as btfmath
+from lightdome.core import reflectance
 from lightdome.core.conventions import lamp_position, local_angles, normalize, object_rotation
 from lightdome.core.shading import falloff_weight
 from lightdome.models.jobs import PipelineParams
@@ -107,11 +108,11 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
         ldir = normalize(L_o - x)
         nv = np.sum(n * vdir, 1)
         nl = np.sum(n * ldir, 1)
-        f_nl, f_rv = btfmath.phong_factors_from_cosines(nl, nv, np.sum(ldir * vdir, 1))  # docs/stores.md
+        f_nl, f_rv = reflectance.phong_factors_from_cosines(nl, nv, np.sum(ldir * vdir, 1))  # docs/stores.md
         tnl[:, m] = f_nl.reshape(Pb, T)
         trv[:, m] = f_rv.reshape(Pb, T)
         tnv[:, m] = nv.reshape(Pb, T)
-        for dst, term in zip((thz, tht, thb), btfmath.half_vector_terms(ldir, vdir, n, t_ref), strict=True):
+        for dst, term in zip((thz, tht, thb), reflectance.half_vector_terms(ldir, vdir, n, t_ref), strict=True):
             dst[:, m] = term.reshape(Pb, T)
         # local directions of the whole patch (at its centre)
         tl, pl = local_angles(frame, normalize(L_o - centre))

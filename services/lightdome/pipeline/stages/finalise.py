@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from lightdome.core import btf as btfmath
+from lightdome.core.reflectance import DIFFUSE_MODELS, LOBES
 from lightdome.stores.btf import EXCLUSION_KINDS, BTFStore
 
 from .common import Progress, StageContext, _installed_by, _noop, install, open_out, record
@@ -58,8 +58,8 @@ def quality_report(store: BTFStore) -> dict:
         "excluded_texel_samples": {k: int(v) for k, v in zip(EXCLUSION_KINDS, excl, strict=True)},
         # patches (with data) per diffuse model the fit chose
         "diffuse_models": {name: int(np.sum(used & (store.diffuse_models() == i)))
-                           for i, name in enumerate(btfmath.DIFFUSE_MODELS)},
-        "lobes": {name: int(np.sum(used & (store.lobes() == i))) for i, name in enumerate(btfmath.LOBES)},
+                           for i, name in enumerate(DIFFUSE_MODELS)},
+        "lobes": {name: int(np.sum(used & (store.lobes() == i))) for i, name in enumerate(LOBES)},
         "alignment": alignment,
         "silhouette_iou": st.get("silhouettes", {}).get("silhouette_iou"),
         "hull_iou": al.get("hull_iou"),

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from lightdome.core import btf as btfmath
+from lightdome.core import reflectance
 from lightdome.stores.btf import BTFStore
 
 from .common import (
@@ -62,9 +62,7 @@ def prepare(spec: dict | StageContext, progress: Progress = _noop) -> dict:
         "euler_convention": a.get("euler_convention"), "lambda_convention": a.get("lambda_convention"),
         "radiometry": radiometry_attrs(cap),
         "phong_normals": PHONG_NORMALS,
-        "diffuse_models": list(btfmath.DIFFUSE_MODELS),
-        "diffuse_formula": btfmath.COUPLED_FORMULA,
-        "lobes": list(btfmath.LOBES), "lobe_formula": btfmath.LOBE_FORMULA,
+        **reflectance.store_attrs(),  # diffuse_models, diffuse_formula, lobes, lobe_formula
         "out": ctx.out, "job": ctx.job,
     })
     store.write_array("poses/measured", cap.measured_poses())
