@@ -229,6 +229,11 @@ def _check() -> None:
     if sorted(n for f in FAMILIES for n in f.lobes) != sorted(LOBES) or any(
             _BY_NAME[n].family != f.name for f in FAMILIES for n in f.lobes):
         raise AssertionError("every lobe belongs to exactly one family, the one it names")
+    if FAMILIES[0].name != "phong" or FAMILIES[0].refit != "exponent":
+        raise AssertionError("Phong's family comes first: the fit chooses its exponent, then tries the others")
+    censored = [f.censored for f in FAMILIES]
+    if censored != sorted(censored):
+        raise AssertionError("censored families come last (they are scored against censored errors)")
 
 
 _check()
@@ -308,7 +313,7 @@ def diffuse_term(i: int, nl, nv=None) -> np.ndarray:
     """The diffuse regressor of model ``i``: ``nl`` (max(n·l, 0)) times the model's shape D (``nl``
     itself for Lambert)."""
     m = _DIFFUSE[int(i)]
-    if m.name == "lambert":
+    if m.formula is None:  # D = 1
         return nl
     if nv is None:
         raise ValueError(f"the {m.name} diffuse model needs n·v: pass terms=(nl, rv, nv)")

@@ -6,6 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from lightdome.core.reflectance import DIFFUSE_MODELS, FAMILY_NAMES
+
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 STAGES = ("prepare", "silhouettes", "carve", "align", "patches", "blocks", "fill", "finalise")
 
@@ -65,8 +67,8 @@ class PipelineParams(BaseModel):
                           "the object's captured pixels at paper scale, within 0.1 dB (docs/stores.md); false: "
                           "float32 arrays as fitted")
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
-    lobes: list[Literal["phong", "aniso", "ggx"]] = Field(
-        default_factory=lambda: ["phong", "aniso", "ggx"], min_length=1, max_length=3,
+    lobes: list[Literal[FAMILY_NAMES]] = Field(  # the lobe families of lightdome.core.reflectance
+        default_factory=lambda: list(FAMILY_NAMES), min_length=1, max_length=len(FAMILY_NAMES),
         description="candidate specular lobes, one chosen per patch by least squares: 'phong' (max(r·v,0)^p, "
                     "the paper's), 'aniso' (half-vector lobes 4× sharper across the patch's t or b axis, "
                     "for fibres, weaves and brushed metal) and 'ggx' (microfacet GGX lobes of width α, "
@@ -74,8 +76,8 @@ class PipelineParams(BaseModel):
                     "bounds; +2 dB on can-ggx under Mitsuba, neutral on the can); ['phong'] is the paper's model")
     exponents: list[float] = Field(default_factory=lambda: [1, 2, 4, 8, 16, 32, 64, 128],
                                    min_length=1, description="candidate Phong exponents (one chosen per patch)")
-    diffuse: list[Literal["lambert", "coupled"]] = Field(
-        default_factory=lambda: ["lambert", "coupled"], min_length=1, max_length=2,
+    diffuse: list[Literal[DIFFUSE_MODELS]] = Field(  # the diffuse models of lightdome.core.reflectance
+        default_factory=lambda: list(DIFFUSE_MODELS), min_length=1, max_length=len(DIFFUSE_MODELS),
         description="candidate diffuse models, one chosen per patch by least squares like the exponent: "
                     "'lambert' (kd·n·l, the paper's Phong) and 'coupled' (Ashikhmin–Shirley's coupled "
                     "diffuse, darker towards grazing light and view, as under a glossy coat); "
