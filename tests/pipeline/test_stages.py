@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from lightdome.core import btf as btfmath
+from lightdome.core import reflectance
 from lightdome.stores.btf import BTFStore
 
 
@@ -36,14 +37,14 @@ def test_fit_and_compression_reconstruct_the_observations(inline_store):
     assert q["patches_with_data"] == st.n_patches
     assert sum(q["excluded_texel_samples"].values()) > 0
     # exponents were chosen per patch, among the candidates, and so were the diffuse models
-    ggx = st.phong["lobe"] >= 3  # GGX patches hold a width α, the others an exponent
+    ggx = np.isin(st.phong["lobe"], reflectance.family("ggx").members)  # GGX: a width α, others an exponent
     assert set(np.unique(st.phong["p"][~ggx])) <= {1, 2, 4, 8, 16, 32, 64, 128}
     assert set(np.unique(st.phong["p"][ggx]).tolist()) <= set(np.float32(btfmath.DEFAULT_GGX_ALPHAS).tolist())
     assert set(np.unique(st.phong["diffuse"])) <= {0, 1}
     assert sum(q["diffuse_models"].values()) == q["patches_with_data"]
     assert st.attrs["diffuse_models"] == ["lambert", "coupled"]
-    assert set(np.unique(st.phong["lobe"])) <= {0, 1, 2, 3, 4}
-    assert st.attrs["lobes"] == ["phong", "aniso_t", "aniso_b", "ggx", "ggx_schlick"]
+    assert set(np.unique(st.phong["lobe"])) <= set(range(len(reflectance.LOBES)))
+    assert st.attrs["lobes"] == list(reflectance.LOBES)
     assert sum(q["lobes"].values()) == q["patches_with_data"]
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from lightdome.core.conventions import lamp_direction, object_rotation, patch_frame
+from lightdome.core.reflectance import LOBES, family
 from lightdome.core.shading import local_to_angles
 from lightdome.pipeline.synthetic import can_mesh
 from lightdome.stores.btf import BTFStore
@@ -96,15 +97,15 @@ def write_store(path: str | Path, *, n_az: int = 12, n_h: int = 4, S: int = 8,
     st.write_array("mesh/vertices", verts.astype(np.float32))
     st.write_array("mesh/faces", faces)
     # "all": patches on each of the five specular lobes in turn (core.reflectance.LOBES)
-    lobe = ((np.arange(P) // 2) % 5 if lobes == "all" else np.zeros(P)).astype(np.uint8)
+    lobe = ((np.arange(P) // 2) % len(LOBES) if lobes == "all" else np.zeros(P)).astype(np.uint8)
     st.write_block(0, P, {
         "patches/texel_face": fid.reshape(P, S, S), "patches/texel_bary": bary.reshape(P, S, S, 3),
         "patches/texel_position": on.reshape(P, S, S, 3), "patches/texel_normal": normal,
         "patches/texel_inside": np.ones((P, S, S), bool), "patches/frame": frame,
         "patches/centre": centre, "samples/dirs": dirs, "samples/valid": valid,
         "phong/kd": kd, "phong/ks": ks,
-        # GGX patches (lobes 3, 4) hold a width α in phong/p, the others an exponent
-        "phong/p": np.where(lobe >= 3, 0.2, pexp).astype(np.float32),
+        # GGX patches hold a width α in phong/p, the others an exponent
+        "phong/p": np.where(np.isin(lobe, family("ggx").members), 0.2, pexp).astype(np.float32),
         # "alternate": every other patch has the coupled diffuse model (core.reflectance.DIFFUSE_MODELS)
         "phong/diffuse": (np.arange(P) % 2 if diffuse == "alternate" else np.zeros(P)).astype(np.uint8),
         "phong/lobe": lobe,

@@ -10,12 +10,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lightdome.core import interp, shading
+from lightdome.core import interp, reflectance, shading
 from lightdome.core.conventions import normalize
 from lightdome.core.reflectance import (
-    anisotropic_lobe,
-    coupled_diffuse,
-    ggx_lobe,
     half_vector_terms,
     phong_factors_from_cosines,
 )
@@ -146,14 +143,13 @@ def _reference_shade(args) -> np.ndarray:
         if texel_phong:
             nv = np.sum(tn * v, 1)
             nl, rv = phong_factors_from_cosines(np.sum(tn * l, 1), nv, np.sum(l * v, 1))
-            nl = np.where(diffuse[patch] == 1, nl * coupled_diffuse(nl, nv), nl)
-            sp = rv ** p_exp[patch]
             hv = half_vector_terms(l, v, tn, t_ref[code])
-            for li in (1, 2):
-                sp = np.where(lobe[patch] == li, anisotropic_lobe(*hv, p_exp[patch], li), sp)
-            nl0 = np.maximum(np.sum(tn * l, 1), 0.0)
-            for li in (3, 4):  # GGX, without and with Schlick's Fresnel
-                sp = np.where(lobe[patch] == li, ggx_lobe(hv[0], nl0, nv, p_exp[patch], li), sp)
+            cos = reflectance.Cosines(nl=nl, rv=rv, nv=nv, nh=hv[0], ht=hv[1], hb=hv[2])
+            sp = np.zeros_like(nl)
+            for li in range(len(reflectance.LOBES)):  # every lobe of the registry (core.reflectance)
+                sp = np.where(lobe[patch] == li, reflectance.specular(li, p_exp[patch], cos), sp)
+            for mi in range(1, len(reflectance.DIFFUSE_MODELS)):
+                nl = np.where(diffuse[patch] == mi, reflectance.diffuse_term(mi, nl, nv), nl)
         else:
             nl, sp = nl_patch[code, k], spec_patch[code, k]
         val = nl[:, None] * kd + sp[:, None] * ks + fade[code, k][:, None] * resid
@@ -175,10 +171,11 @@ def test_shade_pixels_matches_the_numpy_reference(monkeypatch, request, rasteriz
     ref = _reference_shade(args)
     assert np.abs(ref).max() > 0.05  # the scene is lit
     assert args[17].shape[2] > 0  # and the residual is part of it
-    if store == "cyl_texel_coupled":  # both diffuse models and all five lobes are among the shaded patches
-        assert set(np.unique(args[13][args[2]])) == {0, 1}
+    if store == "cyl_texel_coupled":  # every diffuse model and every lobe is among the shaded patches
+        assert set(np.unique(args[13][args[2]])) == set(range(len(reflectance.DIFFUSE_MODELS)))
         lobes = set(np.unique(args[14][args[2]]).tolist())
-        assert lobes == {0, 1, 2, 3, 4} if camera is OUTSIDE else {0, 1, 2, 3} <= lobes  # inside: fewer patches
+        every = set(range(len(reflectance.LOBES)))
+        assert lobes == every if camera is OUTSIDE else len(lobes) >= len(every) - 1  # inside: fewer patches
     np.testing.assert_allclose(got, ref, atol=2e-5, rtol=1e-4)
 
 
@@ -204,13 +201,13 @@ def test_shepard_coefficients_match_core_interp():
 
 def test_patch_phong_specular_factors_follow_the_lobe_of_each_patch(monkeypatch, rasterizer, cyl, cyl_lobes):
     """Patch Phong (the engine, not the kernel, computes the per-patch factors): a patch on an anisotropic
-    lobe gets core.reflectance.anisotropic_lobe of the half vector in its frame, a GGX one ggx_lobe; Phong patches get max(r·v, 0)^p,
+    or GGX lobe gets its core.reflectance formula of the half vector in its frame; Phong patches get max(r·v, 0)^p,
     the same as in a store without lobes."""
     req = _req([], "none")
     base = _captured(monkeypatch, "shade_pixels", cyl, req, rasterizer)
     args = _captured(monkeypatch, "shade_pixels", cyl_lobes, req, rasterizer)
     patch, code, spec, lobe = args[2], args[3], args[20], args[14]
-    assert set(np.unique(lobe[patch])) == {0, 1, 2, 3, 4}
+    assert set(np.unique(lobe[patch])) == set(range(len(reflectance.LOBES)))
     cam = np.asarray(req.camera.position, float)
     for n in np.unique(code, return_index=True)[1]:  # one pixel per (patch, side)
         p, c = patch[n], code[n]
@@ -222,11 +219,9 @@ def test_patch_phong_specular_factors_follow_the_lobe_of_each_patch(monkeypatch,
                 else normalize(np.asarray(li.direction, float))
             l_loc, v_loc = F @ ldir, F @ normalize(cam - x)
             h = normalize(l_loc + v_loc)
-            if lobe[p] == 0:
+            if lobe[p] == reflectance.index("phong"):
                 assert spec[c, k] == pytest.approx(base[20][c, k], abs=1e-12)
-            elif lobe[p] >= 3:
-                want = ggx_lobe(h[2], l_loc[2], v_loc[2], cyl_lobes.p_exp[p], int(lobe[p]))
-                assert spec[c, k] == pytest.approx(float(want), rel=1e-9, abs=1e-12)
-            else:
-                want = anisotropic_lobe(h[2], h[0], h[1], cyl_lobes.p_exp[p], int(lobe[p]))
+            else:  # the lobe's own formula (core.reflectance) from the half vector in the patch frame
+                cos = reflectance.Cosines(nl=l_loc[2], nv=v_loc[2], nh=h[2], ht=h[0], hb=h[1])
+                want = reflectance.specular(int(lobe[p]), cyl_lobes.p_exp[p], cos)
                 assert spec[c, k] == pytest.approx(float(want), rel=1e-9, abs=1e-12)
