@@ -4,7 +4,7 @@ A 512² render of the can touches ~80,000 pixels, each with four texel taps, eig
 and a lamp sum. In numpy every one of those steps is a full-size temporary array (the render was 95 ms,
 70 of them here); fused into one pass per pixel it is a few milliseconds. The maths is the one described
 in :mod:`lightdome.render.engine` and docs/render.md; the numpy building blocks it fuses live in
-:mod:`lightdome.core.shading` and :mod:`lightdome.core.btf` (``phong_factors_from_cosines``), and the tests
+:mod:`lightdome.core.shading` and :mod:`lightdome.core.reflectance` (``phong_factors_from_cosines``, the lobes), and the tests
 compare the two.
 
 The kernels are single-threaded and release the GIL (``nogil``): the service's concurrent renders run
