@@ -25,7 +25,7 @@ Pure numpy (``lightdome.core`` is the importable library of the project).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -91,7 +91,11 @@ class Family:
     censored: bool = False
     refit: str = "coefficients"
     formula: str | None = None
-    members: tuple[int, ...] = field(init=False, default=())
+
+    @property
+    def members(self) -> tuple[int, ...]:
+        """The store indices of its lobes."""
+        return tuple(index(n) for n in self.lobes)
 
 
 # ---- the diffuse models ----------------------------------------------------------------------------------
@@ -218,8 +222,6 @@ LOBES = tuple(m.name for m in _LOBES)  # phong/lobe indexes this
 FAMILY_NAMES = tuple(f.name for f in FAMILIES)  # the job's choices of lobes
 _BY_NAME = {m.name: m for m in _LOBES}
 _FAMILY = {f.name: f for f in FAMILIES}
-for _f in FAMILIES:
-    object.__setattr__(_f, "members", tuple(_BY_NAME[n].index for n in _f.lobes))
 
 
 def _check() -> None:
