@@ -90,6 +90,9 @@ def test_estimate_needs_the_token_and_is_linear_in_the_pose_count(rig, monkeypat
     before = calls[0]
     assert rig.client.get("/v1/plans/paper-72/estimate").json() == a.json() and calls[0] == before
     assert rig.client.get("/v1/plans/no-such/estimate").status_code == 404
+    before = calls[0]  # the densest built-in is swept too: linear in its 2,016 poses
+    assert rig.client.get("/v1/plans/dense-2016/estimate").json()["frames"] == 2016
+    assert calls[0] - before <= 2 * 2016
 
 
 def test_servo_states_jog_torque_and_estimate(rig):

@@ -29,7 +29,8 @@ def _path_time(poses, start):
     return total
 
 
-@pytest.mark.parametrize("name,frames", [("tiny-8", 8), ("small-24", 24), ("paper-72", 72), ("dense-384", 384)])
+@pytest.mark.parametrize("name,frames", [("tiny-8", 8), ("small-24", 24), ("paper-72", 72), ("dense-384", 384),
+                                         ("dense-1080", 1080), ("dense-2016", 2016)])
 def test_builtins_have_their_frame_counts_and_fit_the_default_rig(name, frames):
     plan = builtin_plan(name)
     plan.check_limits(RIG)
@@ -46,6 +47,36 @@ def test_min_travel_order_is_a_permutation_and_beats_the_listed_order():
     assert sorted(tuple(p.as_list()) for p in ordered) == sorted(tuple(p.as_list()) for p in listed)
     assert _path_time(ordered, start) < 0.9 * _path_time(listed, start)
     assert ordered == order_min_travel(listed, RIG, start)  # deterministic: a resume needs the same order
+
+
+@pytest.mark.parametrize("name,minutes,tilts,lamps", [("dense-1080", (4.0, 5.0), 60, 90),
+                                                      ("dense-2016", (7.0, 8.0), 75, 90)])
+def test_dense_plans_cover_the_hemispheres_and_their_estimates_are_bounded_and_cheap(name, minutes, tilts, lamps,
+                                                                                     monkeypatch):
+    import lightdome.models.plan as plan_mod
+
+    plan = builtin_plan(name)
+    poses = plan.listed_poses()
+    assert max(p.beta for p in poses) == tilts and min(p.lambda_ for p in poses) == 15
+    assert max(p.lambda_ for p in poses) == lamps
+    calls = [0]
+    real = plan_mod.move_time
+
+    def counted(*a):
+        calls[0] += 1
+        return real(*a)
+
+    monkeypatch.setattr(plan_mod, "move_time", counted)
+    est = estimate_plan(plan, RIG)
+    assert len(poses) > plan_mod.GREEDY_MAX and calls[0] <= 2 * len(poses)  # the sweep: linear, no n² search
+    assert est.frames == len(poses) and est.backgrounds == len({p.lambda_ for p in poses})
+    assert minutes[0] * 60 < est.total_s < minutes[1] * 60
+    assert f"about {est.total_s / 60:.1f} min at real-time speed" in plan.description  # the description says so
+    # a serpentine: α turns one step at a time, also from one tilt or lamp angle to the next (no 350° fly-back)
+    step = plan.grid.alpha.step
+    ordered = plan.ordered_poses(RIG)
+    assert sorted(tuple(p.as_list()) for p in ordered) == sorted(tuple(p.as_list()) for p in poses)
+    assert max(abs(b.alpha - a.alpha) for a, b in zip(ordered[:-1], ordered[1:], strict=True)) <= step + 1e-9
 
 
 def test_estimate_adds_motion_exposure_and_plates():

@@ -4,8 +4,9 @@ A plan is either an axis grid (the Cartesian product of per-axis values) or an e
 Poses are ordered to minimise travel time (greedy nearest neighbour under the servo profile model, then
 2-opt), unless ``order: as-given``. :func:`estimate_plan` predicts frame count and duration before a run.
 
-Built-in plans: ``tiny-8``, ``small-24`` (tests, demos), ``paper-72`` (72 frames like the paper's can) and
-``dense-384`` (denser views and lamp angles, λ 15–75°).
+Built-in plans: ``tiny-8``, ``small-24`` (tests, demos), ``paper-72`` (72 frames like the paper's can),
+``dense-384`` (denser views and lamp angles, λ 15–75°), ``dense-1080`` and ``dense-2016`` (tilts to 60° / 75°,
+λ 15–90°; about 4.4 and 7.4 minutes at real-time speed).
 """
 
 from __future__ import annotations
@@ -187,8 +188,15 @@ GREEDY_MAX = 400  # up to this many poses: greedy nearest neighbour + 2-opt (bou
 SWEEP_BIN_DEG = 5.0
 
 
-def _sweep(idx: list[int], pts: list[dict[str, float]], levels: tuple[str, ...], reverse: bool) -> list[int]:
-    """Boustrophedon over ``levels`` (5° bins, outer to inner), the last axis by value; O(n log n)."""
+def _sweep(idx: list[int], pts: list[dict[str, float]], levels: tuple[str, ...], visits: list[int]) -> list[int]:
+    """Boustrophedon over ``levels`` (5° bins, outer to inner), the last axis by value; O(n log n).
+
+    Each level reverses its direction on every visit, counted over the whole sweep (``visits[depth]``), so
+    every row starts where the one before it ended, also below a level with a single bin (γ = 0 in every
+    built-in: a per-parent parity would run every α row the same way and fly back 350° each time)."""
+    depth = len(visits) - len(levels)
+    reverse = visits[depth] % 2 == 1
+    visits[depth] += 1
     name = levels[0]
     if len(levels) == 1:
         return sorted(idx, key=lambda i: (pts[i][name], i), reverse=reverse)
@@ -196,8 +204,8 @@ def _sweep(idx: list[int], pts: list[dict[str, float]], levels: tuple[str, ...],
     for i in idx:
         groups.setdefault(math.floor(pts[i][name] / SWEEP_BIN_DEG), []).append(i)
     out: list[int] = []
-    for k, key in enumerate(sorted(groups, reverse=reverse)):
-        out += _sweep(groups[key], pts, levels[1:], reverse=(k % 2 == 1))
+    for key in sorted(groups, reverse=reverse):
+        out += _sweep(groups[key], pts, levels[1:], visits)
     return out
 
 
@@ -210,7 +218,8 @@ def order_min_travel(poses: list[Pose], rig: RigConfig, start: dict[str, float])
     pts = [p.as_dict() for p in poses]
     n = len(pts)
     if n > GREEDY_MAX:
-        return [poses[i] for i in _sweep(list(range(n)), pts, ("lambda", "beta", "gamma", "alpha"), False)]
+        levels = ("lambda", "beta", "gamma", "alpha")
+        return [poses[i] for i in _sweep(list(range(n)), pts, levels, [0] * len(levels))]
     remaining = list(range(n))
     tour: list[int] = []
     cur = start
@@ -314,6 +323,24 @@ BUILTIN_PLANS: dict[str, dict] = {
                        "(0-60°) x 4 lamp angles (15-75°, beyond paper-72's 30-60°).",
         "grid": {"alpha": {"start": -172.5, "stop": 172.5, "step": 15}, "beta": [0, 20, 40, 60], "gamma": 0,
                  "lambda": [15, 35, 55, 75]},
+    },
+    # The dense plans sample the view hemisphere in rings like a BTF lab's goniometer (tilts in 15° steps, up
+    # to 60° / 75°) and light the object from 15° to 90° off the camera; the estimates (default rig, 50 ms
+    # exposure, no settle) are what `lightdome plan estimate` prints; tests/rig/test_plans.py keeps them so.
+    "dense-1080": {
+        "name": "dense-1080",
+        "description": "1,080 frames, about 4.4 min at real-time speed: 36 turns (10° steps) x 5 tilts "
+                       "(0-60° in 15° steps) x 6 lamp angles (15-90° in 15° steps).",
+        "grid": {"alpha": {"start": -175, "stop": 175, "step": 10}, "beta": {"start": 0, "stop": 60, "step": 15},
+                 "gamma": 0, "lambda": {"start": 15, "stop": 90, "step": 15}},
+    },
+    "dense-2016": {
+        "name": "dense-2016",
+        "description": "2,016 frames, about 7.4 min at real-time speed: 48 turns (7.5° steps) x 6 tilts "
+                       "(0-75° in 15° steps) x 7 lamp angles (15-90° in 12.5° steps).",
+        "grid": {"alpha": {"start": -176.25, "stop": 176.25, "step": 7.5},
+                 "beta": {"start": 0, "stop": 75, "step": 15}, "gamma": 0,
+                 "lambda": {"start": 15, "stop": 90, "step": 12.5}},
     },
 }
 

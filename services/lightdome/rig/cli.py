@@ -42,8 +42,8 @@ def register(app: typer.Typer) -> None:
     def capture_cmd(
         scene: str = typer.Option("can", "--scene", help="scene name or file for the simulated dome; "
                                   "'synthetic': no dome, a test-pattern camera"),
-        plan: str = typer.Option("small-24", "--plan", help="built-in plan name (tiny-8, small-24, paper-72) "
-                                 "or a plan file (YAML/JSON)"),
+        plan: str = typer.Option("small-24", "--plan", help="built-in plan name (tiny-8, small-24, paper-72, "
+                                 "dense-384, dense-1080, dense-2016) or a plan file (YAML/JSON)"),
         out: Path = typer.Option(..., "--out", help="capture store to write, <name>.zarr"),
         time_scale: float = typer.Option(1.0, "--time-scale", help="sim time scale: virtual seconds per real "
                                          "second (1 real time, 10 ten times faster, 0 as fast as possible)"),
