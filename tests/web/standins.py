@@ -41,7 +41,7 @@ from lightdome.models.session import JogRequest, RebootRequest, StartSession
 from lightdome.stores.capture import CaptureStore
 
 AXES = {"alpha": (1, -180, 180), "beta": (2, -90, 90), "gamma": (3, -180, 180), "lambda": (4, -5, 175)}
-PLANS = {"tiny-6": 6, "small-12": 12, "paper-72": 72}
+PLANS = {"tiny-6": 6, "small-12": 12, "paper-72": 72, "dense-250": 250}
 
 
 def png(arr: np.ndarray, alpha: np.ndarray | None = None) -> bytes:

@@ -167,6 +167,28 @@ def test_failed_session_shows_reason_and_resumes(page, stack, artifacts_dir):
     expect(page.locator("#frames img")).to_have_count(6)
 
 
+@pytest.mark.parametrize("stack", [{"frame_interval": 0.01}], indirect=True)
+def test_frame_grid_shows_a_long_session_a_page_at_a_time(page, stack):
+    """A dense session's frames: one page of thumbnails (FRAMES_PAGE = 96 in web/js/pages/capture.js) that
+    follows the capture, never one image per frame at once; earlier pages on request."""
+    start_capture(page, stack.token, "dense-250", 250, "long1")
+    expect(page.locator("#session-state")).to_have_text("finished: success", timeout=30_000)
+    frames = page.locator("#frames img")
+    expect(frames).to_have_count(250 - 2 * 96)  # the last page, followed while the frames came in
+    expect(page.locator("#frames-page")).to_contain_text("frames 193–250 of 250 (page 3 of 3)")
+    assert frames.first.get_attribute("data-index") == "192"
+    expect(page.locator("#frames-next")).to_be_disabled()
+    page.click("#frames-prev")
+    expect(frames).to_have_count(96)
+    assert frames.first.get_attribute("data-index") == "96" and frames.last.get_attribute("data-index") == "191"
+    page.click("#frames-prev")
+    expect(page.locator("#frames-page")).to_contain_text("frames 1–96 of 250 (page 1 of 3)")
+    expect(page.locator("#frames-prev")).to_be_disabled()
+    page.click("#frames-next")
+    page.click("#frames-next")
+    expect(frames).to_have_count(58)
+
+
 def test_service_errors_are_shown(page, stack, artifacts_dir):
     page.goto("/#/rig")
     page.evaluate(f"sessionStorage.setItem('lightdome.token', {stack.token!r})")

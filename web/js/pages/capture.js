@@ -5,6 +5,8 @@ import { ESTOP_TEXT, readRig } from "./rig.js";
 
 const ACTIVE = new Set(["running", "pausing", "paused", "aborting", "starting"]);
 const WATCHED_KEY = "lightdome.capture.session"; // the session shown, kept while the tab lives
+// Thumbnails on one page of the frame grid: a 2,016-frame session is 21 pages of images, never 2,016 at once.
+export const FRAMES_PAGE = 96;
 
 export const sessionName = (s) => s.name ?? s.id ?? s.session_id ?? s.session;
 
@@ -34,6 +36,10 @@ export function mount(main, ctx, [linked] = []) {
   const abortBtn = h("button", { type: "button", id: "abort", onclick: () => action("abort") }, "Abort");
   const latest = h("figure", { class: "latest", id: "latest" }, h("figcaption", {}, "Latest frame"));
   const grid = h("div", { class: "frames", id: "frames", "aria-label": "frames captured so far" });
+  const prevPage = h("button", { type: "button", id: "frames-prev", onclick: () => goPage(page - 1) }, "‹ Earlier");
+  const nextPage = h("button", { type: "button", id: "frames-next", onclick: () => goPage(page + 1) }, "Later ›");
+  const pageText = h("span", { id: "frames-page", class: "muted", "aria-live": "polite" });
+  const pager = h("div", { class: "row", id: "frames-pager", hidden: true }, prevPage, pageText, nextPage);
   const sessions = h("tbody", { id: "sessions" });
 
   const simOnly = ctx.config.mode === "sim";
@@ -55,7 +61,7 @@ export function mount(main, ctx, [linked] = []) {
         progress, progText, reason, nextStep,
         h("div", { class: "row" }, pauseBtn, resumeBtn, abortBtn),
         latest)),
-    h("div", { class: "card" }, h("h2", {}, "Frames so far"), grid),
+    h("div", { class: "card" }, h("h2", {}, "Frames so far"), pager, grid),
     h("div", { class: "card" }, h("h2", {}, "Sessions"),
       h("div", { class: "table-wrap" }, h("table", {},
         h("thead", {}, h("tr", {}, ...["Session", "State", "Frames", "Reason", ""].map((t) => h("th", { scope: "col" }, t)))),
@@ -63,7 +69,9 @@ export function mount(main, ctx, [linked] = []) {
 
   let current = null;    // session id shown
   let live = null;       // SSE subscription to the rig's events
-  let shownFrames = 0;
+  let shownFrames = 0;   // frames known to be written (the grid shows one page of them)
+  let page = 0;          // the grid's page
+  let follow = true;     // the grid shows the last page, and moves on with the capture
   let nFrames = 0;
   let pollTimer = null;
   let estopped = false;
@@ -147,15 +155,42 @@ export function mount(main, ctx, [linked] = []) {
 
   function frameUrl(i, thumb) { return api("rig", thumb ? RIG.thumbnail(current, i) : RIG.frame(current, i)); }
 
+  const thumb = (i) => h("img", { src: frameUrl(i, true), alt: `frame ${i + 1}`, loading: "lazy", "data-index": i });
+  const lastPage = () => Math.max(0, Math.ceil(shownFrames / FRAMES_PAGE) - 1);
+
+  function drawPage() {
+    const a = page * FRAMES_PAGE, b = Math.min(shownFrames, a + FRAMES_PAGE);
+    const imgs = [];
+    for (let i = a; i < b; i++) imgs.push(thumb(i));
+    grid.replaceChildren(...imgs);
+    updatePager();
+  }
+
+  function updatePager() {
+    const pages = lastPage() + 1;
+    const a = page * FRAMES_PAGE, b = Math.min(shownFrames, a + FRAMES_PAGE);
+    pager.hidden = pages <= 1;
+    pageText.textContent = ` frames ${a + 1}–${b} of ${shownFrames} (page ${page + 1} of ${pages}) `;
+    prevPage.disabled = page <= 0;
+    nextPage.disabled = page >= pages - 1;
+  }
+
+  function goPage(p) {
+    page = Math.min(Math.max(0, p), lastPage());
+    follow = page === lastPage();
+    drawPage();
+  }
+
   function addFrames(upTo) {
-    for (let i = shownFrames; i < upTo; i++) {
-      grid.append(h("img", { src: frameUrl(i, true), alt: `frame ${i + 1}`, loading: "lazy", "data-index": i }));
-    }
-    if (upTo > shownFrames) {
-      latest.replaceChildren(h("img", { id: "latest-img", src: frameUrl(upTo - 1, false), alt: `latest frame, ${upTo}` }),
-        h("figcaption", {}, `Latest frame: ${upTo} of ${nFrames}`));
-    }
-    shownFrames = Math.max(shownFrames, upTo);
+    if (upTo <= shownFrames) return;
+    const before = shownFrames;
+    shownFrames = upTo;
+    latest.replaceChildren(h("img", { id: "latest-img", src: frameUrl(upTo - 1, false), alt: `latest frame, ${upTo}` }),
+      h("figcaption", {}, `Latest frame: ${upTo} of ${nFrames}`));
+    if (follow && page !== lastPage()) { page = lastPage(); drawPage(); return; }
+    // the new frames that fall on the page shown (none when the user went back to an earlier, full page)
+    for (let i = Math.max(before, page * FRAMES_PAGE); i < Math.min(upTo, (page + 1) * FRAMES_PAGE); i++) grid.append(thumb(i));
+    updatePager();
   }
 
   /** Show a session's status (SessionInfo of the rig service). */
@@ -195,7 +230,7 @@ export function mount(main, ctx, [linked] = []) {
   }
 
   function watch(id, initial) {
-    if (current !== id) { grid.replaceChildren(); shownFrames = 0; }
+    if (current !== id) { grid.replaceChildren(); shownFrames = 0; page = 0; follow = true; updatePager(); }
     current = id;
     sessionStorage.setItem(WATCHED_KEY, id);
     document.getElementById("session-id").textContent = id;
