@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
 
@@ -72,6 +74,31 @@ def test_report_command_prints_json(inline_store):
     for key in ("images_per_patch", "compression_ratio", "alignment", "silhouette_iou", "hull_iou", "timings_s"):
         assert key in rep
     assert set(rep["images_per_patch"]) >= {"fit", "pca", "total", "no_clamp", "pca_only"}
+
+
+def test_report_carries_each_stage_and_each_workers_peak_memory(inline_store, tmp_path):
+    from lightdome.pipeline import stages
+
+    rep = BTFStore.open(inline_store).quality
+    peak = rep["peak_rss_mib"]
+    assert set(peak) >= {"prepare", "silhouettes", "carve", "align", "patches", "blocks", "fill"}
+    assert all(v > 0 for v in peak.values())
+    # inline: one process ran every stage, and its high-water mark only grows
+    (worker,) = rep["workers_peak_rss_mib"]
+    assert worker.endswith(f":{os.getpid()}") and rep["workers_peak_rss_mib"][worker] == max(peak.values())
+    # on workers the chord hands fill the block tasks' results: a skipped (redelivered) block has no figures
+    st = BTFStore.open(inline_store)
+    copy = str(tmp_path / "copy.zarr")
+    shutil.copytree(inline_store, copy)
+    figures = stages.record_blocks({"out": copy}, [{"block": 0, "peak_rss_mib": 300.5, "worker": "a:1"},
+                                                   {"block": 1, "peak_rss_mib": 410.0, "worker": "b:2"},
+                                                   {"block": 2, "peak_rss_mib": 350.0, "worker": "a:1"},
+                                                   {"block": 3, "patches": 0, "skipped": True}, None])
+    assert figures == {"peak_rss_mib": 410.0, "workers": {"a:1": 350.0, "b:2": 410.0}}
+    blocks = BTFStore.open(copy).attrs["stages"]["blocks"]
+    assert blocks["workers"] == figures["workers"] and st.attrs["stages"]["blocks"] != blocks
+    rep2 = stages.quality_report(BTFStore.open(copy))
+    assert rep2["peak_rss_mib"]["blocks"] == 410.0 and rep2["workers_peak_rss_mib"]["b:2"] == 410.0
 
 
 def test_extraction_is_at_unit_irradiance_and_nominal_exposure(synth_capture, inline_store, tmp_path):

@@ -169,7 +169,8 @@ def _register(app: Celery) -> None:
             out = stages.run_block(spec, block)
             if _same_attempt(board, job_id, spec):  # a retry may have reset the board while this ran
                 board.block_done(job_id, block)
-            return {"block": block, "patches": out.get("patches", 0)}
+            return {"block": block, "patches": out.get("patches", 0),
+                    **{k: out[k] for k in ("peak_rss_mib", "worker") if k in out}}
         return _guarded(self, spec, job_id, board_url, prefix, "blocks", work)
 
     @app.task(name="lightdome.pipeline.fill", **opts)
@@ -181,6 +182,7 @@ def _register(app: Celery) -> None:
             if rec.get("blocks_done", 0) < rec.get("n_blocks", 0):
                 raise self.retry(countdown=2, max_retries=FILL_WAIT_RETRIES)
             board.stage_started(job_id, "fill")
+            stages.record_blocks(spec, _block_results)  # the blocks' peak memory, from their results
             stages.mark_started(spec, "fill")
             return stages.fill(spec, _progress(board, job_id))
         return _guarded(self, spec, job_id, board_url, prefix, "fill", work)

@@ -48,12 +48,15 @@ from .common import (
     open_capture,
     open_out,
     partial_path,
+    peak_rss_mib,
     platform_of,
     radiometry_attrs,
     record,
+    record_blocks,
     sample_geometry,
     with_work_path,
     work_path,
+    worker_name,
 )
 from .fill import fill, fill_unseen_texels
 from .finalise import finalise, quality_report
@@ -77,11 +80,11 @@ __all__ = [
     "fill_unseen_texels", "finalise", "FIT_BATCH_ELEMENTS", "frame_gains", "hull_masks", "icp_point_to_plane",
     "install", "iou", "is_capture_store", "JobInputError", "lamp_falloff_of", "lamp_of", "load_scan",
     "make_patches", "mark_started", "mark_work", "n_blocks_of", "nominal_exposure_of", "open_capture", "open_out",
-    "partial_path", "PHONG_NORMALS", "_plate", "plate_noise_sigma", "platform_of", "prepare", "Progress",
-    "quality_report", "radiometry_attrs", "record", "refine_on_silhouettes", "register_scan", "render_masks",
+    "partial_path", "peak_rss_mib", "PHONG_NORMALS", "_plate", "plate_noise_sigma", "platform_of", "prepare", "Progress",
+    "quality_report", "radiometry_attrs", "record", "record_blocks", "refine_on_silhouettes", "register_scan", "render_masks",
     "render_masks_moved", "run_block", "run_inline", "sample_geometry", "scan_truth", "SEQUENTIAL",
     "silhouette_mask", "silhouette_mask_noise", "silhouettes", "StageContext", "true_masks_for",
-    "true_surface", "with_work_path", "work_path",
+    "true_surface", "with_work_path", "work_path", "worker_name",
 ]
 
 SEQUENTIAL = {"prepare": prepare, "silhouettes": silhouettes, "carve": carve, "align": align,
@@ -98,8 +101,8 @@ def run_inline(spec: dict, progress: Progress = _noop) -> dict:
             fn(ctx, progress)
         store = open_out(ctx)
         nb = int(store.attrs["n_blocks"])
-        for b in range(nb):
-            run_block(ctx, b, progress)
+        results = [run_block(ctx, b, progress) for b in range(nb)]
+        record_blocks(ctx, results)
         mark_started(ctx, "fill")
         fill(ctx, progress)
         return finalise(ctx, progress)

@@ -28,7 +28,9 @@ from .common import (
     lamp_of,
     open_capture,
     open_out,
+    peak_rss_mib,
     platform_of,
+    worker_name,
 )
 
 FIT_BATCH_ELEMENTS = 250_000  # observations (samples × texels × channels) fitted together
@@ -238,4 +240,5 @@ def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop)
     store.write_block(start, stop, out)
     store.group["blocks/done"][block] = True
     progress("blocks", 1.0, f"block {block}: patches {start}-{stop - 1}")
-    return {"block": block, "patches": stop - start, "seconds": time.perf_counter() - t0}
+    return {"block": block, "patches": stop - start, "seconds": time.perf_counter() - t0,
+            "peak_rss_mib": peak_rss_mib(), "worker": worker_name()}

@@ -203,10 +203,30 @@ def _frames(cap: CaptureStore, batch: int = 12):
         yield from cap.read("images", slice(a, min(a + batch, cap.n_frames)))
 
 
+def peak_rss_mib() -> float:
+    """This process's resident-memory high-water mark so far, MiB (``ru_maxrss``: KiB on Linux). A worker
+    process serves many tasks: its mark after a task is the most that worker has held, this task included."""
+    import resource
+    import sys
+
+    kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1024.0 if sys.platform == "darwin" else 1.0)
+    return round(kib / 1024.0, 1)
+
+
+def worker_name() -> str:
+    """``host:pid`` of the process running a stage (a Celery worker's pool process, or the inline runner)."""
+    import os
+    import socket
+
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
 def record(store: BTFStore, stage: str, t0: float, figures: dict) -> dict:
     figures = dict(figures)
     figures["seconds"] = round(time.perf_counter() - t0, 4)
     figures["finished_at"] = time.time()
+    figures["peak_rss_mib"] = peak_rss_mib()
+    figures["worker"] = worker_name()
     prev = dict((store.attrs.get("stages") or {}).get(stage) or {})
     prev.update(figures)
     store.merge_attr("stages", {stage: prev})
@@ -314,6 +334,22 @@ def _installed_by(ctx: StageContext) -> dict | None:
     if st.attrs.get("status") == "success" and st.provenance.get("job") == ctx.job:
         return st.quality
     return None
+
+
+def record_blocks(spec: dict | StageContext, results: list) -> dict:
+    """The block tasks' peak memory (their results, as the chord hands them to fill) in ``stages.blocks``:
+    ``peak_rss_mib`` the largest, ``workers`` {worker: its largest}. Blocks run concurrently and must not
+    write attributes themselves; results without figures (a redelivered, skipped block) are passed over."""
+    workers: dict[str, float] = {}
+    for r in results or []:
+        if isinstance(r, dict) and isinstance(r.get("peak_rss_mib"), int | float) and r.get("worker"):
+            workers[r["worker"]] = max(workers.get(r["worker"], 0.0), float(r["peak_rss_mib"]))
+    if not workers:
+        return {}
+    figures = {"peak_rss_mib": max(workers.values()), "workers": workers}
+    store = open_out(spec)
+    store.merge_attr("stages", {"blocks": {**(store.attrs.get("stages", {}).get("blocks") or {}), **figures}})
+    return figures
 
 
 def mark_started(spec: dict | StageContext, stage: str) -> None:

@@ -38,6 +38,16 @@ def quality_report(store: BTFStore) -> dict:
     timings = {k: v.get("seconds") for k, v in st.items() if isinstance(v, dict) and "seconds" in v}
     if "patches" in st and "fill" in st and "started_at" in st.get("fill", {}):
         timings["blocks"] = round(st["fill"]["started_at"] - st["patches"]["finished_at"], 4)
+    # peak resident memory: per stage (blocks: the largest block task), and per worker process over the job
+    peak = {k: v["peak_rss_mib"] for k, v in st.items() if isinstance(v, dict) and "peak_rss_mib" in v}
+    workers: dict[str, float] = {}
+    for v in st.values():
+        marks = dict((v.get("workers") or {}) if isinstance(v, dict) else {})
+        if isinstance(v, dict) and v.get("worker"):
+            marks[v["worker"]] = v.get("peak_rss_mib")
+        for w, mib in marks.items():
+            if isinstance(mib, int | float):
+                workers[w] = max(workers.get(w, 0.0), float(mib))
     rms = np.asarray(g["quality/rms_error"][...])
     # the store's reconstruction of the captured samples over the object's texels, as PSNR (the samples
     # are 8-bit units at unit irradiance): an in-sample figure, weighted by each patch's valid samples
@@ -67,6 +77,8 @@ def quality_report(store: BTFStore) -> dict:
                                                          "valid_fraction", "filled_texels", "filled_patches",
                                                          "unseen_fraction")},
         "timings_s": timings,
+        "peak_rss_mib": peak,
+        "workers_peak_rss_mib": workers,
     }
 
 
