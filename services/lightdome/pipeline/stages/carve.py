@@ -23,11 +23,13 @@ def carve(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     store = open_out(ctx)
     cam = camera_of(cap)
     masks = np.asarray(store.group["silhouettes/masks"][...])
-    # dilate by one pixel so discretisation never carves away true surface
+    # dilate by one pixel so discretisation never carves away true surface (in place: every frame's mask is
+    # held at once, N·H·W bytes, 0.6 GB for 2,016 frames of 640×480, so no second and third copy of it)
     import cv2
 
     k = np.ones((3, 3), np.uint8)
-    masks = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in masks])
+    for i in range(len(masks)):
+        masks[i] = cv2.dilate(masks[i].astype(np.uint8), k) > 0
     dist = float(np.linalg.norm(cam.position))
     half = 0.5 * min(cam.height / cam.fy, cam.width / cam.fx) * dist  # what the camera sees at the origin
     res = params.voxel_resolution
@@ -42,11 +44,13 @@ def carve(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     store.write_array("hull/faces", faces.astype(np.int32))
     store.write_array("hull/occupancy", occ)
     store.update_attrs(hull_grid={"half_mm": half, "resolution": res})
+    del masks  # the dilated masks are done with: the refinement below holds the raw and the refined ones
     # Parts that move with the object but are not always outside the plate (the platform's post, seen
     # against its own image in the plate) are carved away by the views where they match the plate; keep
     # only the silhouette pixels the hull covers, so later stages see the object alone.
     raw = np.asarray(store.group["silhouettes/masks"][...])
-    refined = hull_masks(occ, g, cam, cap.measured_poses(), dist) & raw
+    refined = hull_masks(occ, g, cam, cap.measured_poses(), dist)
+    refined &= raw
     store.write_array("silhouettes/masks", refined, chunks=(1, cam.height, cam.width))
     figures = {"voxels": int(occ.sum()), "voxel_mm": float(step), "hull_volume_mm3": float(occ.sum() * step ** 3),
                "silhouette_pixels_removed": int(raw.sum() - refined.sum())}
