@@ -13,6 +13,17 @@ from pathlib import Path
 import typer
 
 _CONN_HELP = "Redis URL for broker, results and job board (default: env LIGHTDOME_REDIS_URL; none: embedded SQLite)"
+_S3_HELP = ("S3-compatible endpoint for s3:// stores and scans, e.g. http://minio:9000 (default: env "
+            "FSSPEC_S3_ENDPOINT_URL, else AWS); credentials from env AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY")
+
+
+def use_s3_endpoint(url: str) -> None:
+    """Point every ``s3://`` URL this process (and the worker's forked pool) opens at ``url``: fsspec's
+    configuration, and ``FSSPEC_S3_ENDPOINT_URL`` for processes it starts."""
+    import fsspec.config
+
+    os.environ["FSSPEC_S3_ENDPOINT_URL"] = url
+    fsspec.config.conf.setdefault("s3", {})["endpoint_url"] = url
 
 
 def _settings(redis: str | None, broker: str | None, prefix: str | None, data_dir: str | None = None,
@@ -47,11 +58,15 @@ def register(app: typer.Typer) -> None:
                                                         help="seconds before a dead worker's task is redelivered"),
         loglevel: str = typer.Option("INFO", "--loglevel", help="Celery log level"),
         hostname: str | None = typer.Option(None, "--hostname", "-n", help="worker node name"),
+        s3_endpoint: str | None = typer.Option(None, "--s3-endpoint", help=_S3_HELP),
     ) -> None:
-        """Start a Celery worker for processing jobs."""
+        """Start a Celery worker for processing jobs (on this machine or any other that reaches Redis and
+        the stores: `lightdome worker --redis redis://HOST:6379/0`)."""
         # one BLAS/OpenMP thread per process: workers scale by processes, and results stay bit-identical
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")
+        if s3_endpoint:
+            use_s3_endpoint(s3_endpoint)
         from lightdome.pipeline.tasks import make_celery
 
         s = _settings(redis, broker, prefix, data_dir, visibility_timeout)
@@ -207,6 +222,7 @@ def register(app: typer.Typer) -> None:
         objects_dir: str | None = typer.Option(None, "--objects-dir", help="a job's out must lie in this folder"),
         captures_dir: str | None = typer.Option(None, "--captures-dir",
                                                 help="a job's out may never lie in this folder"),
+        s3_endpoint: str | None = typer.Option(None, "--s3-endpoint", help=_S3_HELP),
     ) -> None:
         """Serve the job API (submit, list, status, cancel, retry, SSE events) over HTTP."""
         import uvicorn
@@ -215,6 +231,8 @@ def register(app: typer.Typer) -> None:
         from lightdome.pipeline.api import create_app
 
         setup_logging("pipeline")  # lightdome.* loggers as JSON lines on stderr
+        if s3_endpoint:
+            use_s3_endpoint(s3_endpoint)
 
         update = {"host": host, "port": port}
         for key, value in (("data_root", data_root), ("objects_dir", objects_dir), ("captures_dir", captures_dir)):

@@ -92,14 +92,42 @@ def open_capture(url: str) -> CaptureStore:
         raise JobInputError(f"capture {url!r} cannot be opened: {type(exc).__name__}: {exc}") from exc
 
 
+def read_input(path: str) -> bytes | None:
+    """The bytes of an input file beside the stores: a local path, or a URL through fsspec (``s3://…``,
+    with the usual fsspec configuration, so a worker on another machine reads the same file); None when
+    there is no such file."""
+    if "://" not in path:
+        p = Path(path)
+        return p.read_bytes() if p.is_file() else None
+    import fsspec
+
+    try:
+        with fsspec.open(path, "rb") as f:
+            return f.read()
+    except (FileNotFoundError, IsADirectoryError):
+        return None
+
+
 def load_scan(path: str):
-    """The scan as an Open3D TriangleMesh, or JobInputError if it is missing, not a mesh, or empty."""
+    """The scan as an Open3D TriangleMesh, or JobInputError if it is missing, not a mesh, or empty. A URL
+    (``s3://bucket/scan.ply``) is read through fsspec into a temporary file (Open3D reads only files)."""
+    import tempfile
+
     import open3d as o3d
 
-    p = Path(path)
-    if not p.is_file():
-        raise JobInputError(f"scan {path!r} does not exist")
-    mesh = o3d.io.read_triangle_mesh(str(p))
+    if "://" in path:
+        data = read_input(path)
+        if data is None:
+            raise JobInputError(f"scan {path!r} does not exist")
+        with tempfile.TemporaryDirectory(prefix="lightdome-scan-") as tmp:
+            local = Path(tmp) / "scan.ply"
+            local.write_bytes(data)
+            mesh = o3d.io.read_triangle_mesh(str(local))
+    else:
+        p = Path(path)
+        if not p.is_file():
+            raise JobInputError(f"scan {path!r} does not exist")
+        mesh = o3d.io.read_triangle_mesh(str(p))
     if len(mesh.triangles) == 0 or len(mesh.vertices) < 4:
         raise JobInputError(f"scan {path!r} is not a triangle mesh or is empty "
                             f"({len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles)")

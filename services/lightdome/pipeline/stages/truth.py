@@ -4,30 +4,41 @@ silhouettes, the true surface and the alignment's errors modulo the shape's symm
 from __future__ import annotations
 
 import json
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 
 from lightdome.pipeline.geometry import icp_point_to_plane, raycast_scene, rotation_angle, transform
 from lightdome.stores.capture import CaptureStore
 
+from .common import read_input
+
+
+def _truth_candidates(scan_path: str) -> list[str]:
+    """Where the simulator may have written the scan's truth, beside the PLY (a path or a URL)."""
+    scheme, sep, rest = scan_path.rpartition("://")
+    p = PurePosixPath(rest) if sep else Path(rest)
+    cands = (p.with_suffix(".truth.json"), p.with_suffix(".json"), type(p)(str(p) + ".json"),
+             p.parent / (p.stem + "_truth.json"))
+    return [f"{scheme}{sep}{c}" for c in cands]
+
 
 def scan_truth(scan_path: str) -> dict | None:
-    """The scan's true scan→object transform where the simulator wrote one beside the PLY."""
-    p = Path(scan_path)
-    for cand in (p.with_suffix(".truth.json"), p.with_suffix(".json"), Path(str(p) + ".json"),
-                 p.parent / (p.stem + "_truth.json")):
-        if cand.is_file():
-            try:
-                d = json.loads(cand.read_text())
-            except json.JSONDecodeError:
-                continue
-            for key in ("object_from_scan", "T_object_from_scan", "T_object_scan", "transform", "T", "matrix"):
-                if key in d:
-                    T = np.asarray(d[key], dtype=float)
-                    if T.shape == (4, 4):
-                        return {"T": T, "scene_name": d.get("scene_name") or d.get("scene"),
-                                "path": str(cand)}
+    """The scan's true scan→object transform where the simulator wrote one beside the PLY (a local path,
+    or a URL read through fsspec)."""
+    for cand in _truth_candidates(scan_path):
+        data = read_input(cand)
+        if data is None:
+            continue
+        try:
+            d = json.loads(data)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        for key in ("object_from_scan", "T_object_from_scan", "T_object_scan", "transform", "T", "matrix"):
+            if key in d:
+                T = np.asarray(d[key], dtype=float)
+                if T.shape == (4, 4):
+                    return {"T": T, "scene_name": d.get("scene_name") or d.get("scene"), "path": cand}
     return None
 
 
