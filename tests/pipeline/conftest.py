@@ -101,3 +101,23 @@ def digest(path) -> str:
             h.update(f.encode())
             h.update(Path(root, f).read_bytes())
     return h.hexdigest()
+
+
+def store_arrays(url: str) -> dict:
+    """Every array of a zarr group (a path or an fsspec URL), read whole: name → numpy array."""
+    import numpy as np
+    import zarr
+
+    g = zarr.open_group(url, mode="r")
+    return {name: np.asarray(a[...]) for name, a in g.members(max_depth=None) if isinstance(a, zarr.Array)}
+
+
+def assert_same_arrays(a_url: str, b_url: str) -> None:
+    """Two stores hold the same arrays, array for array (names, shapes, dtypes and every value)."""
+    import numpy as np
+
+    a, b = store_arrays(a_url), store_arrays(b_url)
+    assert a.keys() == b.keys(), f"arrays only in one store: {sorted(a.keys() ^ b.keys())}"
+    for name in a:
+        assert a[name].dtype == b[name].dtype, name
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)

@@ -19,13 +19,7 @@ from lightdome.pipeline import stages
 from lightdome.pipeline.board import open_board
 from lightdome.pipeline.settings import PipelineSettings
 from tests.conftest import wait_for
-from tests.pipeline.conftest import SMALL, digest
-
-
-def _arrays(url: str) -> dict[str, np.ndarray]:
-    g = zarr.open_group(url, mode="r")
-    return {name: np.asarray(a[...]) for name, a in g.members(max_depth=None) if isinstance(a, zarr.Array)}
-
+from tests.pipeline.conftest import SMALL, assert_same_arrays, digest
 
 
 def _spec(cap: dict, out: Path, **params) -> dict:
@@ -70,10 +64,7 @@ def test_worker_main_process_killed_mid_chord_job_finishes_and_equals_an_unkille
     for job in (killed, plain):
         wait_for(lambda j=job: board.get(j)["state"] in ("succeeded", "failed"), 180, what=f"job {job}")
         assert board.get(job)["state"] == "succeeded", board.get(job)["error"]
-    a, b = _arrays(str(tmp_path / "killed.zarr")), _arrays(str(tmp_path / "plain.zarr"))
-    assert a.keys() == b.keys()
-    for name in a:
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert_same_arrays(str(tmp_path / "killed.zarr"), str(tmp_path / "plain.zarr"))
     assert digest(synth_capture["capture"]) == before  # the capture is only read
     kinds = {e["kind"] for e in board.events(killed)}
     assert {"state", "stage", "block"} <= kinds
