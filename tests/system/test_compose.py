@@ -205,3 +205,32 @@ def test_sample_hardware_config_and_udev_rule_agree():
     assert 'SYMLINK+="ttyDXL"' in line
     run = re.search(r"RUN\+=\"(.*)\"", line).group(1)
     assert shlex.split(run)[:2] == ["/bin/sh", "-c"] and "echo 1 > " in run and "latency_timer" in run
+
+
+def _commands(text: str) -> list[str]:
+    """The command lines of a text's ```bash blocks, comments stripped, spaces normalised."""
+    lines = [ln for block in re.findall(r"```bash\n(.*?)```", text, re.S) for ln in block.splitlines()]
+    return [" ".join(ln.split("#")[0].split()) for ln in lines if ln.split("#")[0].strip()]
+
+
+def test_readme_deploy_commands_are_what_compose_and_the_worker_cli_support():
+    """The README's deploy section: its `--scale worker=N` line is one of the compose file's own (and the
+    worker service stays scalable), and its worker-machine command parses with the real `lightdome worker`,
+    Redis URL and S3 endpoint included (credentials in the environment, never on the command line)."""
+    readme = (REPO / "README.md").read_text()
+    section = readme.split("\n## Deploy", 1)[1].split("\n## ", 1)[0]
+    cmds = _commands(section)
+    header = [" ".join(ln.lstrip("# ").split("#")[0].split())
+              for ln in (REPO / "docker-compose.yml").read_text().splitlines() if ln.startswith("#")]
+    scale = [c for c in cmds if "--scale worker=" in c]
+    assert scale and set(scale) <= set(header), (scale, header)
+    worker = COMPOSE["services"]["worker"]
+    assert "container_name" not in worker and "ports" not in worker
+    assert parse_cli(worker["command"])[0] == "worker"
+    (machine,) = [c for c in cmds if " worker " in f"{c} " and "lightdome" in c]
+    argv = shlex.split(machine)
+    i = next(k for k, a in enumerate(argv) if a.endswith("lightdome"))
+    assert {e.partition("=")[0] for e in argv[:i]} == {"AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"}
+    command, ctx = parse_cli(argv[i + 1:])
+    assert command == "worker"
+    assert ctx.params["redis"].startswith("redis://") and ctx.params["s3_endpoint"].startswith("http://")
