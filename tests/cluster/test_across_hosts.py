@@ -19,14 +19,17 @@ blocks are slowed by ``fault_delay_s`` so both are mid-block), and with the chor
   unless-stopped`` would.
 
 The job must then succeed on the replacement alone, with ``a`` still cut off (a lab cannot count on a
-partition healing), and its store must equal array for array a one-host run of the same capture
-(``run_inline`` in the test's process, from the same S3 capture to another S3 store).
+partition healing in time), and its store must equal array for array a one-host run of the same capture
+(``run_inline`` in the test's process, from the same S3 capture to another S3 store). Then the partition
+heals, as partitions do: ``a``'s link comes back and its stale block ends (its S3 call fails: the task
+is ignored as over, or retried and the retried copy skipped as already done). The finished job must stay succeeded and its store
+(on S3 written in place: ``out`` itself) keep ``status: success`` and the same arrays: before the fix that
+came with this test, the stale copy's failure marked the finished store ``failed``.
 
-Not covered: ``a``'s link coming back while its stale block is still in flight. Its worker is stopped
-before its link would return: a stale block that writes after ``fill`` could rewrite chunks of the
-finished store (S3 stores are written in place), which this test does not claim to be safe.
+Not covered: a stale block that is past its reads when cut off and writes its chunks after ``fill`` (this
+one is cut off while it sleeps at the start of its block, so it never reaches its writes).
 
-Needs root and ``ip netns`` (skipped otherwise). About a minute on two cores.
+Needs root and ``ip netns`` (skipped otherwise). About 2 min on two idle cores (4 when they are shared).
 """
 
 from __future__ import annotations
@@ -50,12 +53,12 @@ import pytest
 from tests.conftest import REPO, wait_for
 from tests.pipeline.conftest import SMALL, assert_same_arrays
 
-pytestmark = [pytest.mark.cluster, pytest.mark.slow, pytest.mark.timeout(420)]
+pytestmark = [pytest.mark.cluster, pytest.mark.slow, pytest.mark.timeout(540)]
 
 S3_PORT = 5000
 CREDENTIALS = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}
 VISIBILITY_TIMEOUT = 6  # s: a dead or cut-off worker's block comes back this long after its last renewal
-BLOCK_DELAY = 5.0  # s of sleep at the start of every block of the cluster's job: time to act mid-block
+BLOCK_DELAY = 3.0  # s of sleep at the start of every block of the cluster's job: time to act mid-block
 TOKEN = "cluster-test-token"
 
 
@@ -131,6 +134,9 @@ class Lab:
 
     def cut_off(self, host: str) -> None:
         _ip("link", "set", self.hosts[host].veth, "down")
+
+    def heal(self, host: str) -> None:
+        _ip("link", "set", self.hosts[host].veth, "up")
 
     def dump(self, chars: int = 4000) -> str:
         return "\n".join(f"----- {p.name} (exit {p.proc.poll()}) {p.log}\n{p.text()[-chars:]}" for p in self.procs)
@@ -216,24 +222,32 @@ def lab(artifacts_dir):
 
 
 def _worker(lab: Lab, host: str, name: str, prefix: str) -> Proc:
-    """``lightdome worker`` on ``host``, as a lab starts one on a new machine (README, deploy)."""
+    """Start ``lightdome worker`` on ``host``, as a lab starts one on a new machine (README, deploy)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("FSSPEC_", "AWS_"))}
     env.update(CREDENTIALS, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
                PYTHONPATH=os.pathsep.join([str(REPO / "services"), *filter(None, [env.get("PYTHONPATH")])]))
     argv = [sys.executable, "-m", "lightdome", "worker", "--redis", lab.redis_url, "--s3-endpoint", lab.s3_url,
             "--prefix", prefix, "--concurrency", "1", "--visibility-timeout", str(VISIBILITY_TIMEOUT),
             "--hostname", f"{name}@host-{host}", "--loglevel", "INFO"]
-    w = lab.start(host, name, argv, env)
+    return lab.start(host, name, argv, env)
 
+
+def _ready(*workers: Proc) -> None:
     def ready():
-        assert w.proc.poll() is None, f"worker {name} exited ({w.proc.returncode})"
-        return " ready." in w.text()
-    wait_for(ready, 120, interval=0.2, what=f"worker {name} on host {host} to be ready")
-    return w
+        for w in workers:
+            assert w.proc.poll() is None, f"worker {w.name} exited ({w.proc.returncode})"
+        return all(" ready." in w.text() for w in workers)
+    wait_for(ready, 120, interval=0.2, what=f"workers {[w.name for w in workers]} to be ready")
 
 
 def _received_block(w: Proc) -> bool:
     return "Task lightdome.pipeline.block[" in w.text()
+
+
+def _last_block_ended(w: Proc) -> str | None:
+    """How the last block task ``w`` received ended, as its log says (None: not yet)."""
+    after = w.text().rsplit("Task lightdome.pipeline.block[", 1)[-1]
+    return next((k for k in ("succeeded", " retry: ", " ignored", "raised", "ERROR") if k in after), None)
 
 
 @contextlib.contextmanager
@@ -271,8 +285,8 @@ def test_job_survives_a_host_cut_off_and_a_worker_killed_and_equals_a_one_host_r
 
     prefix = f"ldcluster-{lab.tag}"
     with _logs_on_failure(lab):
-        wa = _worker(lab, "a", "wa", prefix)
-        wb = _worker(lab, "b", "wb", prefix)
+        wa, wb = _worker(lab, "a", "wa", prefix), _worker(lab, "b", "wb", prefix)
+        _ready(wa, wb)
         settings = PipelineSettings(redis_url=lab.redis_url, prefix=prefix, token=TOKEN)
         api = TestClient(create_app(settings))
         auth = {"Authorization": f"Bearer {TOKEN}"}
@@ -297,6 +311,7 @@ def test_job_survives_a_host_cut_off_and_a_worker_killed_and_equals_a_one_host_r
         rec = job()
         assert rec["blocks_done"] < rec["n_blocks"], "the faults must come mid-chord"
         wb2 = _worker(lab, "b", "wb2", prefix)  # the restart a supervisor would do
+        _ready(wb2)
 
         def finished():
             rec = job()
@@ -315,4 +330,15 @@ def test_job_survives_a_host_cut_off_and_a_worker_killed_and_equals_a_one_host_r
 
         assert zarr.open_group(out, mode="r").attrs["status"] == "success"
         assert_same_arrays(out, reference)
+        # the partition heals: host a's stale block ends, and nothing about the finished job changes
+        lab.heal("a")
+        ended = wait_for(lambda: _last_block_ended(wa), 240, interval=0.5,
+                         what="host a's stale block to end once its link is back")
+        if ended == " retry: ":  # its retried copy runs somewhere and is skipped: the block is done
+            wait_for(lambda: any("'skipped': True" in w.text() for w in (wa, wb2)), 120, interval=0.5,
+                     what="the retried copy of host a's block to be skipped")
+        assert job()["state"] == "succeeded"
+        assert zarr.open_group(out, mode="r").attrs["status"] == "success"
+        assert_same_arrays(out, reference)
+        print(f"host a's stale block: {ended.strip()}")
         print(f"cluster job {cluster_s:.0f} s, whole test {time.monotonic() - t_start:.0f} s")

@@ -214,3 +214,38 @@ def test_patch_count_follows_the_capture_resolution():
     n_small, n_large = auto_patch_count(small, 34_300.0, 14), auto_patch_count(large, 34_300.0, 14)
     assert n_large == 1801 and abs(n_large / n_small - 4) < 0.01  # the simulated can at 640×480: 1,801
     assert auto_patch_count(large, 1.0, 14) == 16  # never fewer than 16 patches
+
+
+def test_a_stale_task_that_fails_after_the_job_finished_leaves_the_job_and_its_store(tmp_path, monkeypatch):
+    """A worker cut off from the network whose block was redelivered, and the job finished meanwhile: its
+    copy failing later (when the network returns) must neither fail the job nor mark the store, which on
+    object storage is ``out`` itself. And an unreachable object store is transient: retried, not fatal."""
+    from botocore.exceptions import EndpointConnectionError
+
+    from lightdome.pipeline import tasks
+
+    settings = PipelineSettings(redis_url=None, data_dir=str(tmp_path / "broker"), prefix="ldstale")
+    app = tasks.make_celery(settings)
+    board = open_board(settings.board_url, settings.prefix)
+    spec = stages.with_work_path(JobRequest(capture="s3://b/c.zarr", scan="s3://b/s.ply", out="s3://b/o.zarr",
+                                            params=PipelineParams(**SMALL)).model_dump(), "stale")
+    marked, opened = [], []
+    monkeypatch.setattr(tasks.stages, "mark_work", lambda *a, **k: marked.append(a))
+
+    def unreachable(_spec):
+        opened.append(1)
+        raise EndpointConnectionError(endpoint_url="http://s3.lab:9000/b/o.zarr/zarr.json")
+    monkeypatch.setattr(tasks.stages, "open_out", unreachable)
+    block = app.tasks["lightdome.pipeline.block"]
+    board.create("stale", spec, 4)
+    board.succeeded("stale")
+    block.apply(args=(spec, "stale", settings.board_url, settings.prefix, 0))
+    assert board.get("stale")["state"] == "succeeded" and not marked
+    # the same error for a job still running: retried (eagerly here) MAX_RETRIES times, then the job fails
+    opened.clear()
+    board.create("running", spec, 4)
+    block.apply(args=(spec, "running", settings.board_url, settings.prefix, 0))
+    assert len(opened) == 1 + tasks.MAX_RETRIES
+    rec = board.get("running")
+    assert rec["state"] == "failed" and f"after {tasks.MAX_RETRIES} retries" in rec["error"], rec
+    assert len(marked) == 1

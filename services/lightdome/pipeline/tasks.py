@@ -16,13 +16,26 @@ from celery.exceptions import Ignore, Retry, SoftTimeLimitExceeded
 
 from lightdome.models.jobs import STAGES
 from lightdome.pipeline import stages
-from lightdome.pipeline.board import JobBoard, open_board
+from lightdome.pipeline.board import TERMINAL, JobBoard, open_board
 from lightdome.pipeline.leases import LeaseStep
 from lightdome.pipeline.settings import PipelineSettings
 from lightdome.stores.damage import DamagedStore
 
-# transient: storage or network hiccups; anything else is a bug or bad input and fails the job
-TRANSIENT = (ConnectionError, TimeoutError, BlockingIOError, InterruptedError)
+
+def _transient() -> tuple[type[BaseException], ...]:
+    """Storage or network hiccups: the task is retried; anything else is a bug or bad input and fails the job.
+    An object store that cannot be reached (botocore's connection and HTTP client errors, which are not
+    the builtin ConnectionError) is one: a worker cut off from S3 retries rather than failing the job."""
+    kinds: list[type[BaseException]] = [ConnectionError, TimeoutError, BlockingIOError, InterruptedError]
+    try:
+        from botocore.exceptions import ConnectionError as BotoConnectionError
+        from botocore.exceptions import HTTPClientError
+    except ImportError:  # no S3 support installed
+        return tuple(kinds)
+    return (*kinds, BotoConnectionError, HTTPClientError)
+
+
+TRANSIENT = _transient()
 MAX_RETRIES = 3
 REQUEST_KEYS = ("capture", "scan", "out", "replace", "params")  # JobRequest's fields: what the board records
 FILL_WAIT_RETRIES = 300  # × 2 s: how long fill waits for the last duplicate-counted block
@@ -91,6 +104,11 @@ def _guarded(task, spec: dict, job_id: str, board_url: str, prefix: str, stage: 
         raise Ignore()
 
     def fail(message: str) -> None:
+        rec = board.get(job_id)
+        if rec and rec["state"] in TERMINAL:
+            # a stale copy (say of a worker cut off from the network, whose task was redelivered and the job
+            # finished meanwhile): the job's store is complete (on object storage it is ``out`` itself)
+            return
         board.failed(job_id, message)
         stages.mark_work(spec, "failed", message)
 
