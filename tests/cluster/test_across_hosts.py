@@ -21,13 +21,14 @@ blocks are slowed by ``fault_delay_s`` so both are mid-block), and with the chor
 The job must then succeed on the replacement alone, with ``a`` still cut off (a lab cannot count on a
 partition healing in time), and its store must equal array for array a one-host run of the same capture
 (``run_inline`` in the test's process, from the same S3 capture to another S3 store). Then the partition
-heals, as partitions do: ``a``'s link comes back and its stale block ends (its S3 call fails: the task
-is ignored as over, or retried and the retried copy skipped as already done). The finished job must stay succeeded and its store
-(on S3 written in place: ``out`` itself) keep ``status: success`` and the same arrays: before the fix that
-came with this test, the stale copy's failure marked the finished store ``failed``.
+heals, as partitions do: ``a``'s link comes back and its stale block ends (its S3 call fails: the task is
+ignored as over, or retried and the retried copy skipped as already done). The finished job must stay
+succeeded and its store (on S3 written in place: ``out`` itself) keep ``status: success`` and the same
+arrays: before the fix that came with this test, the stale copy's failure marked the finished store
+``failed``.
 
-Not covered: a stale block that is past its reads when cut off and writes its chunks after ``fill`` (this
-one is cut off while it sleeps at the start of its block, so it never reaches its writes).
+Not covered: a stale block that is past its reads when cut off and writes its chunks after ``fill``
+(this one is cut off before or during the sleep at the start of its block, before any read or write).
 
 Needs root and ``ip netns`` (skipped otherwise). About 2 min on two idle cores (4 when they are shared).
 """
@@ -176,13 +177,14 @@ def _can_use_netns() -> str | None:
 
 
 @pytest.fixture
-def lab(artifacts_dir):
+def lab(request):
     """The hosts, with Redis and the S3 server started; everything is removed at the end, even on failure."""
     reason = _can_use_netns()
     if reason:
         pytest.skip(reason)
     pytest.importorskip("moto")
     pytest.importorskip("s3fs")
+    artifacts_dir = request.getfixturevalue("artifacts_dir")
     tag = f"ld{uuid.uuid4().hex[:5]}"  # interface names stay under 15 characters: ldXXXXXah
     net = _free_subnet()
     logs = artifacts_dir / tag
