@@ -162,3 +162,35 @@ def stages_params() -> dict:
     from lightdome.models.jobs import PipelineParams
 
     return PipelineParams().model_dump()
+
+
+def test_a_store_out_of_reach_is_neither_damaged_nor_bad_input(monkeypatch):
+    """An object store that cannot be reached for now (a worker cut off from S3) raises its own error, which
+    the tasks retry, where a codec error is still a damaged store that fails the job with its chunk."""
+    from botocore.exceptions import EndpointConnectionError
+
+    from lightdome.pipeline import tasks
+    from lightdome.stores import damage
+    from lightdome.stores.capture import CaptureStore
+
+    away = EndpointConnectionError(endpoint_url="http://s3.lab:9000/b/c.zarr/zarr.json")
+
+    class Array:
+        shape, chunks = (2,), (1,)
+
+        def __init__(self, exc):
+            self.exc = exc
+
+        def __getitem__(self, sel):
+            raise self.exc
+    with pytest.raises(EndpointConnectionError):
+        damage.read({"images": Array(away)}, "images", "s3://b/c.zarr")
+    with pytest.raises(DamagedStore, match="chunk"):
+        damage.read({"images": Array(RuntimeError("Zstd decompression error"))}, "images", "s3://b/c.zarr")
+
+    def unreachable(cls, url, mode="r+"):
+        raise away
+    monkeypatch.setattr(CaptureStore, "open", classmethod(unreachable))
+    with pytest.raises(EndpointConnectionError):
+        stages.open_capture("s3://b/c.zarr")
+    assert isinstance(away, tasks.TRANSIENT)

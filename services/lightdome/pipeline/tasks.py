@@ -19,23 +19,11 @@ from lightdome.pipeline import stages
 from lightdome.pipeline.board import TERMINAL, JobBoard, open_board
 from lightdome.pipeline.leases import LeaseStep
 from lightdome.pipeline.settings import PipelineSettings
-from lightdome.stores.damage import DamagedStore
+from lightdome.stores.damage import UNREACHABLE, DamagedStore
 
-
-def _transient() -> tuple[type[BaseException], ...]:
-    """Storage or network hiccups: the task is retried; anything else is a bug or bad input and fails the job.
-    An object store that cannot be reached (botocore's connection and HTTP client errors, which are not
-    the builtin ConnectionError) is one: a worker cut off from S3 retries rather than failing the job."""
-    kinds: list[type[BaseException]] = [ConnectionError, TimeoutError, BlockingIOError, InterruptedError]
-    try:
-        from botocore.exceptions import ConnectionError as BotoConnectionError
-        from botocore.exceptions import HTTPClientError
-    except ImportError:  # no S3 support installed
-        return tuple(kinds)
-    return (*kinds, BotoConnectionError, HTTPClientError)
-
-
-TRANSIENT = _transient()
+# transient: storage or network hiccups, an unreachable object store included (stores.damage.UNREACHABLE):
+# retried; anything else is a bug or bad input and fails the job
+TRANSIENT = UNREACHABLE
 MAX_RETRIES = 3
 REQUEST_KEYS = ("capture", "scan", "out", "replace", "params")  # JobRequest's fields: what the board records
 FILL_WAIT_RETRIES = 300  # × 2 s: how long fill waits for the last duplicate-counted block

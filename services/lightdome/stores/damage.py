@@ -4,6 +4,8 @@ A truncated or corrupt chunk makes zarr's codec raise (``RuntimeError: Zstd deco
 nothing in the message to say where; a missing array raises a bare ``KeyError``; a garbage ``zarr.json``
 raises ``JSONDecodeError``. :func:`read` turns all of them into :class:`DamagedStore`, whose message is one
 line: ``<store>: array 'images' chunk (3, 0, 0, 0) (images/c/3/0/0/0) cannot be read: <codec error>``.
+A store that cannot be *reached* (:data:`UNREACHABLE`: the network or the object store is away) is not
+damaged: those errors pass through as they are, so a job retries rather than failing.
 """
 
 from __future__ import annotations
@@ -12,6 +14,19 @@ import itertools
 import math
 
 import numpy as np
+
+
+def _unreachable() -> tuple[type[BaseException], ...]:
+    kinds: list[type[BaseException]] = [ConnectionError, TimeoutError, BlockingIOError, InterruptedError]
+    try:  # botocore's connection and HTTP client errors (S3 through s3fs) are not the builtin ConnectionError
+        from botocore.exceptions import ConnectionError as BotoConnectionError
+        from botocore.exceptions import HTTPClientError
+    except ImportError:  # no S3 support installed
+        return tuple(kinds)
+    return (*kinds, BotoConnectionError, HTTPClientError)
+
+
+UNREACHABLE = _unreachable()  # a store, or the network to it, away for now: not a damaged store
 
 
 class DamagedStore(ValueError):
@@ -51,6 +66,8 @@ def array(group, name: str, store: str):
         return group[name]
     except KeyError as exc:
         raise DamagedStore(f"{store}: array {name!r} is missing", store=store, array=name) from exc
+    except UNREACHABLE:
+        raise
     except Exception as exc:
         raise DamagedStore(f"{store}: array {name!r} has unreadable metadata ({_one_line(exc)})",
                            store=store, array=name) from exc
@@ -61,6 +78,8 @@ def read(group, name: str, store: str, sel=Ellipsis) -> np.ndarray:
     arr = array(group, name, store)
     try:
         return np.asarray(arr[sel])
+    except UNREACHABLE:
+        raise
     except Exception as exc:
         chunk = bad_chunk(arr)
         where = ""

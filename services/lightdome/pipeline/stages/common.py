@@ -18,6 +18,7 @@ from lightdome.core.conventions import lamp_position, object_rotation
 from lightdome.models.jobs import JobRequest, PipelineParams
 from lightdome.stores.btf import BTFStore
 from lightdome.stores.capture import CaptureStore, is_capture_store  # noqa: F401 (re-exported)
+from lightdome.stores.damage import UNREACHABLE
 
 Progress = Callable[[str, float, str], None]
 
@@ -86,6 +87,8 @@ def as_params(params: PipelineParams | dict) -> PipelineParams:
 def open_capture(url: str) -> CaptureStore:
     try:
         return CaptureStore.open(url, mode="r")
+    except UNREACHABLE:
+        raise  # the store is away for now (network, object store): the task is retried, the job goes on
     except (FileNotFoundError, ValueError) as exc:
         raise JobInputError(f"capture {url!r} cannot be opened as a capture store: {exc}") from exc
     except Exception as exc:  # zarr raises several kinds for a missing group
