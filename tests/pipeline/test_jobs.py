@@ -19,13 +19,7 @@ from lightdome.pipeline import stages
 from lightdome.pipeline.board import open_board
 from lightdome.pipeline.settings import PipelineSettings
 from tests.conftest import wait_for
-from tests.pipeline.conftest import SMALL, digest
-
-
-def _arrays(url: str) -> dict[str, np.ndarray]:
-    g = zarr.open_group(url, mode="r")
-    return {name: np.asarray(a[...]) for name, a in g.members(max_depth=None) if isinstance(a, zarr.Array)}
-
+from tests.pipeline.conftest import SMALL, assert_same_arrays, digest
 
 
 def _spec(cap: dict, out: Path, **params) -> dict:
@@ -70,10 +64,7 @@ def test_worker_main_process_killed_mid_chord_job_finishes_and_equals_an_unkille
     for job in (killed, plain):
         wait_for(lambda j=job: board.get(j)["state"] in ("succeeded", "failed"), 180, what=f"job {job}")
         assert board.get(job)["state"] == "succeeded", board.get(job)["error"]
-    a, b = _arrays(str(tmp_path / "killed.zarr")), _arrays(str(tmp_path / "plain.zarr"))
-    assert a.keys() == b.keys()
-    for name in a:
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert_same_arrays(str(tmp_path / "killed.zarr"), str(tmp_path / "plain.zarr"))
     assert digest(synth_capture["capture"]) == before  # the capture is only read
     kinds = {e["kind"] for e in board.events(killed)}
     assert {"state", "stage", "block"} <= kinds
@@ -223,3 +214,38 @@ def test_patch_count_follows_the_capture_resolution():
     n_small, n_large = auto_patch_count(small, 34_300.0, 14), auto_patch_count(large, 34_300.0, 14)
     assert n_large == 1801 and abs(n_large / n_small - 4) < 0.01  # the simulated can at 640×480: 1,801
     assert auto_patch_count(large, 1.0, 14) == 16  # never fewer than 16 patches
+
+
+def test_a_stale_task_that_fails_after_the_job_finished_leaves_the_job_and_its_store(tmp_path, monkeypatch):
+    """A worker cut off from the network whose block was redelivered, and the job finished meanwhile: its
+    copy failing later (when the network returns) must neither fail the job nor mark the store, which on
+    object storage is ``out`` itself. And an unreachable object store is transient: retried, not fatal."""
+    from botocore.exceptions import EndpointConnectionError
+
+    from lightdome.pipeline import tasks
+
+    settings = PipelineSettings(redis_url=None, data_dir=str(tmp_path / "broker"), prefix="ldstale")
+    app = tasks.make_celery(settings)
+    board = open_board(settings.board_url, settings.prefix)
+    spec = stages.with_work_path(JobRequest(capture="s3://b/c.zarr", scan="s3://b/s.ply", out="s3://b/o.zarr",
+                                            params=PipelineParams(**SMALL)).model_dump(), "stale")
+    marked, opened = [], []
+    monkeypatch.setattr(tasks.stages, "mark_work", lambda *a, **k: marked.append(a))
+
+    def unreachable(_spec):
+        opened.append(1)
+        raise EndpointConnectionError(endpoint_url="http://s3.lab:9000/b/o.zarr/zarr.json")
+    monkeypatch.setattr(tasks.stages, "open_out", unreachable)
+    block = app.tasks["lightdome.pipeline.block"]
+    board.create("stale", spec, 4)
+    board.succeeded("stale")
+    block.apply(args=(spec, "stale", settings.board_url, settings.prefix, 0))
+    assert board.get("stale")["state"] == "succeeded" and not marked
+    # the same error for a job still running: retried (eagerly here) MAX_RETRIES times, then the job fails
+    opened.clear()
+    board.create("running", spec, 4)
+    block.apply(args=(spec, "running", settings.board_url, settings.prefix, 0))
+    assert len(opened) == 1 + tasks.MAX_RETRIES
+    rec = board.get("running")
+    assert rec["state"] == "failed" and f"after {tasks.MAX_RETRIES} retries" in rec["error"], rec
+    assert len(marked) == 1

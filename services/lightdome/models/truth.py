@@ -70,11 +70,23 @@ def scan_truth_path(scan_path: str | os.PathLike) -> Path:
 def read_scan_truth(scan_path: str | os.PathLike) -> ScanTransform | None:
     """The scan's true transform from its sidecar (key ``object_from_scan``, scene name ``scene``), or None
     where there is no sidecar. Raises ``ValueError`` on a sidecar that is not such a file."""
-    path = scan_truth_path(scan_path)
-    if not path.is_file():
-        return None
+    if "://" in str(scan_path):  # a scan on object storage: its sidecar beside it, through fsspec
+        import fsspec
+
+        head, _, name = str(scan_path).rpartition("/")
+        path = f"{head}/{name.rsplit('.', 1)[0]}{SCAN_TRUTH_SUFFIX}"
+        try:
+            with fsspec.open(path, "rb") as f:
+                text = f.read().decode()
+        except (FileNotFoundError, IsADirectoryError):
+            return None
+    else:
+        path = scan_truth_path(scan_path)
+        if not path.is_file():
+            return None
+        text = path.read_text()
     try:
-        d = json.loads(path.read_text())
+        d = json.loads(text)
         T = np.asarray(d[SCAN_TRUTH_KEY], dtype=float)
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"scan truth {str(path)!r} is not a JSON object with a 4×4 {SCAN_TRUTH_KEY!r}: "

@@ -16,13 +16,14 @@ from celery.exceptions import Ignore, Retry, SoftTimeLimitExceeded
 
 from lightdome.models.jobs import STAGES
 from lightdome.pipeline import stages
-from lightdome.pipeline.board import JobBoard, open_board
+from lightdome.pipeline.board import TERMINAL, JobBoard, open_board
 from lightdome.pipeline.leases import LeaseStep
 from lightdome.pipeline.settings import PipelineSettings
-from lightdome.stores.damage import DamagedStore
+from lightdome.stores.damage import UNREACHABLE, DamagedStore
 
-# transient: storage or network hiccups; anything else is a bug or bad input and fails the job
-TRANSIENT = (ConnectionError, TimeoutError, BlockingIOError, InterruptedError)
+# transient: storage or network hiccups, an unreachable object store included (stores.damage.UNREACHABLE):
+# retried; anything else is a bug or bad input and fails the job
+TRANSIENT = UNREACHABLE
 MAX_RETRIES = 3
 REQUEST_KEYS = ("capture", "scan", "out", "replace", "params")  # JobRequest's fields: what the board records
 FILL_WAIT_RETRIES = 300  # × 2 s: how long fill waits for the last duplicate-counted block
@@ -89,8 +90,18 @@ def _guarded(task, spec: dict, job_id: str, board_url: str, prefix: str, stage: 
     if board.is_cancelled(job_id):
         stages.mark_work(spec, "cancelled", "the job was cancelled")
         raise Ignore()
+    rec = board.get(job_id)
+    if rec and rec["state"] == "succeeded":
+        # a stale copy of a finished job's task (redelivered, or retried once a worker cut off from the
+        # network got it back): its store is installed at out and the partial store is gone; nothing to do
+        return {"stage": stage, "skipped": True}
 
     def fail(message: str) -> None:
+        rec = board.get(job_id)
+        if rec and rec["state"] in TERMINAL:
+            # a stale copy (say of a worker cut off from the network, whose task was redelivered and the job
+            # finished meanwhile): the job's store is complete (on object storage it is ``out`` itself)
+            return
         board.failed(job_id, message)
         stages.mark_work(spec, "failed", message)
 
