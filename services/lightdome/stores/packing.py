@@ -1,0 +1,210 @@
+"""Packing a BTF store: quantised, compressed storage of the arrays a renderer reads (docs/stores.md).
+
+:func:`pack` rewrites the appearance and geometry arrays in place with a storage profile's dtypes (integers
+with a float32 ``_scale`` companion) and Blosc/zstd, refits the residual coefficients against the
+eigen-textures as stored, and replaces arrays a reader can derive (the texel normals) by their recipe.
+``BTFStore.pack`` calls it; :meth:`BTFStore._a` reads what it wrote.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lightdome.stores.btf import (
+    APPEARANCE_ARRAYS,
+    DERIVE_TOLERANCE,
+    DERIVED,
+    GEOMETRY_ARRAYS,
+    OFFSET_SUFFIX,
+    SCALE_SUFFIX,
+    STORAGE_PROFILES,
+    ZSTD_LEVEL,
+    BTFStore,
+    closest_barycentric,
+    grid_points,
+    packed_codec,
+    quantise,
+    quantise_affine,
+)
+
+
+def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, derive: bool = True,
+         normal_smoothing_mm: float | None = None) -> dict:
+    """Rewrite the arrays a renderer reads (:data:`APPEARANCE_ARRAYS`, :data:`GEOMETRY_ARRAYS`) in place
+    with the dtypes of ``STORAGE_PROFILES[profile]`` and Blosc/zstd ``level`` with byte shuffle; names,
+    shapes and chunks stay. A quantised array ``a`` is stored as integers with a float32 companion
+    ``a_scale`` (size 1 on the axes it is shared along): value = a × a_scale. The coefficients are first
+    refitted (least squares, per patch) against the eigen-textures as stored, so that a reader's
+    ``coeffs @ basis`` is the nearest to the unpacked store's; then they are stored. Idempotent up to
+    rounding; ``attrs.storage`` records the profile. Returns that record. Needs a writable store.
+
+    ``derive``: the :data:`DERIVED` arrays whose derivation comes within :data:`DERIVE_TOLERANCE` of
+    the stored values keep no chunks (the texel normals from ``mesh/vertex_normals``, written here: the
+    pipeline's smoothed vertex normals, ``normal_smoothing_mm`` or the store's
+    ``provenance.parameters.normal_smoothing_mm``); readers of :meth:`_a` derive them."""
+    spec = STORAGE_PROFILES[profile]
+    g = store.group
+    names = [n for n in APPEARANCE_ARRAYS + GEOMETRY_ARRAYS if n in g]
+    data = {n: store._a(n) for n in names}
+    new: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+    def stored(n, x):  # (stored values, scale or None, offset or None)
+        dtype, axes, *more = spec.get(n, (None, None))
+        if dtype is None:  # not in the profile: as it is (float32 where it was quantised)
+            return x, None, None
+        if axes is None:
+            return x.astype(dtype), None, None
+        if more[1:] == ["affine"]:
+            return quantise_affine(x, dtype, axes, more[0])
+        return (*quantise(x, dtype, axes, *more), None)
+
+    for n in names:
+        new[n] = stored(n, data[n])
+    if "pca/basis" in new and "pca/coeffs" in new and "pca/rank" in g:
+        q, sc, _ = new["pca/basis"]
+        as_read = q.astype(np.float32) * sc if sc is not None else q.astype(np.float32)
+        coeffs = _refit(store, data["pca/coeffs"], data["pca/basis"], as_read)
+        new["pca/coeffs"] = stored("pca/coeffs", coeffs)
+    record = {}
+
+    def write(n):
+        q, sc, off = new[n]
+        old = g[n]
+        chunks, fill = tuple(old.chunks), old.fill_value
+        g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=fill,
+                       compressors=packed_codec(level), overwrite=True)
+        g[n][...] = q
+        sname = n + SCALE_SUFFIX
+        if sc is not None:
+            g.create_array(sname, shape=sc.shape, chunks=(min(chunks[0], sc.shape[0]),) + sc.shape[1:],
+                           dtype=sc.dtype,
+                           fill_value=0, compressors=packed_codec(level), overwrite=True)
+            g[sname][...] = sc
+        elif sname in g:
+            del g[sname]
+        oname = n + OFFSET_SUFFIX
+        if off is not None:
+            g.create_array(oname, shape=off.shape, chunks=(min(chunks[0], off.shape[0]),) + off.shape[1:],
+                           dtype="float32",
+                           fill_value=0, compressors=packed_codec(level), overwrite=True)
+            g[oname][...] = off
+        elif oname in g:
+            del g[oname]
+        record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {}),
+                     **({"offset": oname} if off is not None else {})}
+
+    for n in names:  # derivable arrays later: written only where the derivation does not hold
+        if not (derive and n in DERIVED):
+            write(n)
+    storage = {"profile": profile, "codec": f"blosc zstd {level} shuffle", "arrays": record}
+    if derive:
+        storage["derived"], storage["derive_errors"] = _derive_arrays(store, data, level, normal_smoothing_mm,
+                                                                           write)
+        for n in storage["derived"]:
+            record[n] = {"dtype": str(g[n].dtype), "derived": DERIVED[n]}
+    g.attrs["storage"] = storage
+    return storage
+
+def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm: float | None, write
+                   ) -> tuple[list[str], dict[str, float]]:
+    """Drop the chunks of every :data:`DERIVED` array that can be derived within tolerance of ``data``
+    (the values before packing) and ``write(name)`` the others, in the order they derive from each
+    other; returns (the arrays dropped, the largest error of each tried)."""
+    g = store.group
+    have = {n for n in DERIVED if n in g}
+    radius = normal_smoothing_mm
+    if radius is None:
+        radius = (store.provenance.get("parameters") or {}).get("normal_smoothing_mm")
+    if "patches/texel_normal" in have and radius is not None:
+        from lightdome.core.patches import smoothed_vertex_normals
+
+        vn = smoothed_vertex_normals(np.asarray(store._a("mesh/vertices"), np.float64),
+                                     np.asarray(store._a("mesh/faces")), float(radius))
+        g.create_array("mesh/vertex_normals", shape=vn.shape, chunks=vn.shape, dtype="float16",
+                       compressors=packed_codec(level), overwrite=True)
+        g["mesh/vertex_normals"][...] = vn.astype(np.float16)
+    face0 = np.asarray(g["patches/texel_face"][...]) if "patches/texel_face" in g else None
+    ok = face0 >= 0 if face0 is not None else None
+
+    def unit(a):  # θ, φ (degrees) pairs → unit vectors
+        t, p = np.radians(a[..., 0::2]), np.radians(a[..., 1::2])
+        return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1)
+
+    def error(name, new, old):
+        new, old = np.asarray(new, np.float64), np.asarray(old, np.float64)
+        if name == "samples/dirs":
+            return float(np.degrees(np.arccos(np.clip(np.sum(unit(new) * unit(old), -1), -1, 1))).max())
+        if name == "patches/texel_face":  # the same texels on the surface, each on the same point
+            if not np.array_equal(new >= 0, ok):
+                return float("inf")
+            verts = np.asarray(store._a("mesh/vertices"), np.float64)
+            faces = np.asarray(store._a("mesh/faces"), np.int64)
+            differ = ok & (new != old)
+            if not differ.any():
+                return 0.0
+            grid = grid_points(store._a("patches/uv_origin"), store._a("patches/uv_axes"), store.patch_size)
+            x = grid[differ]
+            pts = []
+            for f in (new[differ].astype(np.int64), old[differ].astype(np.int64)):
+                tri = verts[faces[f]]
+                pts.append(np.einsum("nk,nkj->nj", closest_barycentric(x, tri), tri))
+            return float(np.linalg.norm(pts[0] - pts[1], axis=1).max())
+        sel = ok
+        if name == "patches/texel_bary":  # the same face: the same barycentrics
+            sel = ok & (np.asarray(store._a("patches/texel_face")) == face0)
+        new, old = new[sel], old[sel]
+        if name == "patches/texel_normal":
+            return float(np.degrees(np.arccos(np.clip(np.sum(new * old, -1), -1, 1))).max())
+        return float(np.abs(new - old).max())
+
+    needs = {"patches/texel_face": ("patches/uv_origin", "patches/uv_axes", "mesh/vertices", "mesh/faces"),
+             "samples/dirs": ("patches/frame", "patches/centre", "samples/lamp_position",
+                              "samples/camera_position"),
+             "patches/texel_bary": ("patches/uv_origin", "patches/uv_axes", "patches/texel_face"),
+             "patches/texel_position": ("patches/texel_face", "mesh/vertices", "mesh/faces"),
+             "patches/texel_normal": ("patches/texel_face", "mesh/vertex_normals")}
+    dropped, errors = [], {}
+    store.__dict__.pop("_derived_cache", None)
+    for name in ("samples/dirs", "patches/texel_face", "patches/texel_bary", "patches/texel_position",
+                 "patches/texel_normal"):
+        if name not in have:
+            continue
+        if any(n not in g for n in needs[name]) or (ok is None and name != "samples/dirs"):
+            write(name)
+            store.__dict__.pop("_derived_cache", None)  # derived from what was just written
+            continue
+        try:
+            err = error(name, store._derived(name), data[name])
+        except Exception:  # something to derive from is not as documented: keep the array
+            err = float("inf")
+        errors[name] = round(err, 6)
+        if not err <= DERIVE_TOLERANCE[name]:
+            write(name)
+            store.__dict__.pop("_derived_cache", None)
+            continue
+        old = g[name]
+        shape, chunks, dtype, fill = old.shape, old.chunks, old.dtype, old.fill_value
+        g.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill,
+                       compressors=packed_codec(level), overwrite=True)  # no chunks: all derived
+        g[name].attrs["derived"] = DERIVED[name]
+        dropped.append(name)
+    store.__dict__.pop("_derived_cache", None)
+    return dropped, errors
+
+def _refit(store: BTFStore, coeffs: np.ndarray, basis: np.ndarray, stored: np.ndarray) -> np.ndarray:
+    """(P, M, K) coefficients c' minimising ‖c'·stored − c·basis‖ per patch and sample (rows beyond each
+    patch's rank stay zero)."""
+    P, K = basis.shape[:2]
+    rank = np.asarray(store.group["pca/rank"][...]).astype(np.int64)
+    out = np.zeros(coeffs.shape, np.float32)
+    step = max(1, store.block_size if "block_size" in store.group.attrs else 64)
+    for a in range(0, P, step):
+        sl = slice(a, min(a + step, P))
+        b = basis[sl].reshape(-1, K, basis[0, 0].size).astype(np.float64)
+        s = stored[sl].reshape(b.shape).astype(np.float64)
+        keep = np.arange(K)[None, :] < rank[sl, None]  # (p, K)
+        b, s = b * keep[..., None], s * keep[..., None]
+        A = np.einsum("pkt,pjt->pkj", b, s)  # basis · storedᵀ
+        G = np.einsum("pkt,pjt->pkj", s, s) + np.einsum("pk,kj->pkj", ~keep, np.eye(K))
+        T = np.linalg.solve(G, np.swapaxes(A, 1, 2))  # G⁻¹ Aᵀ, so c' = c A G⁻¹ = c Tᵀ
+        out[sl] = np.einsum("pmk,pjk->pmj", coeffs[sl].astype(np.float64), T) * keep[:, None, :]
+    return out
