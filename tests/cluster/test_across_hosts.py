@@ -344,3 +344,9 @@ def test_job_survives_a_host_cut_off_and_a_worker_killed_and_equals_a_one_host_r
         assert_same_arrays(out, reference)
         print(f"host a's stale block: {ended.strip()}")
         print(f"cluster job {cluster_s:.0f} s, whole test {time.monotonic() - t_start:.0f} s")
+        # the job API's Celery results (cycles) unsubscribe from the lab's Redis when collected: now, while
+        # it is still there, not in a later test once the namespaces are gone
+        import gc
+
+        api.close()
+        gc.collect()

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lightdome.core.btf import unit_from_local
+from lightdome.core.reflectance import unit_from_local
 
 N_DIR_FEATURES = 9  # l, v, h (3 each)
 
