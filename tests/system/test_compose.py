@@ -234,3 +234,31 @@ def test_readme_deploy_commands_are_what_compose_and_the_worker_cli_support():
     command, ctx = parse_cli(argv[i + 1:])
     assert command == "worker"
     assert ctx.params["redis"].startswith("redis://") and ctx.params["s3_endpoint"].startswith("http://")
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """Compose's merge of an override file: mappings merge key by key, sequences and scalars are replaced."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(base[k], v) if isinstance(v, dict) and isinstance(base.get(k), dict) else v
+    return out
+
+
+def test_the_lab_network_override_opens_redis_with_a_password_to_every_service():
+    """deploy/compose.lab-network.yml (the README's way to let worker machines in): Redis published with
+    requirepass, and every lightdome service's LIGHTDOME_REDIS_URL carrying the same password."""
+    text = (REPO / "deploy" / "compose.lab-network.yml").read_text()
+    merged = _merge(COMPOSE, yaml.safe_load(text))
+    VALIDATOR.validate(merged)
+    redis = merged["services"]["redis"]
+    assert "--requirepass" in redis["command"] and "--appendonly" in redis["command"]
+    assert redis["ports"] == ["${LIGHTDOME_REDIS_BIND:-0.0.0.0}:6379:6379"]
+    assert redis["healthcheck"]["test"] == COMPOSE["services"]["redis"]["healthcheck"]["test"]  # redis-cli ping
+    assert "LIGHTDOME_REDIS_PASSWORD" in redis["environment"]["REDISCLI_AUTH"]  # which redis-cli reads
+    for name in LIGHTDOME_SERVICES:
+        env = merged["services"][name]["environment"]
+        assert env["LIGHTDOME_REDIS_URL"].startswith("redis://:${LIGHTDOME_REDIS_PASSWORD"), name
+        assert env["LIGHTDOME_REDIS_URL"].endswith("@redis:6379/0"), name
+        assert env["LIGHTDOME_ALLOWED_HOSTS"] == COMPOSE["services"][name]["environment"]["LIGHTDOME_ALLOWED_HOSTS"]
+    readme = (REPO / "README.md").read_text()
+    assert "deploy/compose.lab-network.yml" in readme
