@@ -87,10 +87,12 @@ async function start() {
   document.addEventListener("keydown", (ev) => {
     if (ev.altKey && (ev.key === "s" || ev.key === "S")) { ev.preventDefault(); estop(); }
   });
-  window.addEventListener("hashchange", route);
   await pollHealth();
   setInterval(pollHealth, 3000);
   route();
+  // only now: a hash change while the shell was still starting is in location.hash, which route() just
+  // read; listening earlier mounted the page twice (the first copy got the user's input, the second showed)
+  window.addEventListener("hashchange", route);
 }
 
 start();
