@@ -46,12 +46,12 @@ def _check_paths(req: JobRequest, settings: PipelineSettings) -> None:
     if "://" not in req.scan and not Path(req.scan).is_file():
         raise HTTPException(400, f"scan {req.scan!r} does not exist")
     if "://" in req.out:  # object storage: the same refusals where they can be read there
-        from lightdome.stores.capture import group_attrs
+        from lightdome.stores.capture import store_kind
 
-        attrs = group_attrs(req.out)
-        if attrs is not None and "lightdome_capture_version" in attrs:
+        kind = store_kind(req.out)
+        if kind == "capture":
             raise HTTPException(400, f"out {req.out!r} is a capture store; captures are never overwritten")
-        if attrs is not None and not req.replace:
+        if kind == "store" and not req.replace:
             raise HTTPException(409, f"out {req.out!r} already holds a store; submit with \"replace\": true "
                                      "to replace it (the old store stays until the new one is complete)")
         return

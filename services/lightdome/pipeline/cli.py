@@ -250,13 +250,13 @@ def _check_out(capture: str, out: str, replace: bool) -> None:
     from lightdome.pipeline.stages import is_capture_store
 
     if "://" in out:  # object storage: what can be read there
-        from lightdome.stores.capture import group_attrs
+        from lightdome.stores.capture import store_kind
 
-        attrs = group_attrs(out)
-        if attrs is not None and "lightdome_capture_version" in attrs:
+        kind = store_kind(out)
+        if kind == "capture":
             typer.echo(f"--out {out} is a capture store; captures are never overwritten", err=True)
             raise typer.Exit(2)
-        if attrs is not None and not replace:
+        if kind == "store" and not replace:
             typer.echo(f"--out {out} already holds a store; pass --replace to replace it (the old store "
                        "stays until the new one is complete)", err=True)
             raise typer.Exit(2)

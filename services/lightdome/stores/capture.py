@@ -40,6 +40,15 @@ def group_attrs(path: str | Path) -> dict | None:
     return attrs if isinstance(attrs, dict) else {}
 
 
+def store_kind(url: str | Path) -> str | None:
+    """What holds ``url`` (a local path or an fsspec URL): "capture" (a capture store), "store" (another
+    zarr group, e.g. a BTF store) or None (no readable zarr group there)."""
+    attrs = group_attrs(url)
+    if attrs is None:
+        return None
+    return "capture" if "lightdome_capture_version" in attrs else "store"
+
+
 def is_capture_store(path: str | Path) -> bool:
     """Whether ``path`` is (or lies inside) a zarr group with capture attributes."""
     p = Path(path).resolve()

@@ -360,17 +360,17 @@ def _install_on_object_storage(ctx: StageContext) -> str:
     lost halfway leaves the complete partial store, and the retry's install starts over from it."""
     import fsspec
 
-    from lightdome.stores.capture import group_attrs
+    from lightdome.stores.capture import store_kind
 
     work, out = ctx.work_path.rstrip("/"), ctx.out.rstrip("/")
     fs, out_path = fsspec.core.url_to_fs(out)
     work_path_ = fsspec.core.url_to_fs(work)[1]
-    old = group_attrs(out)
-    if old is not None:
+    kind = store_kind(out)
+    if kind is not None:
         if not ctx.request.replace:
             raise JobInputError(f"out {out!r} exists (written since the job was submitted) and the job was "
                                 "not submitted with replace: true; the new store is left at " + repr(work))
-        if "lightdome_capture_version" in old:
+        if kind == "capture":
             raise JobInputError(f"out {out!r} is a capture store; it is never replaced")
     if fs.exists(out_path):
         if fs.exists(f"{out_path}/zarr.json"):
@@ -390,13 +390,9 @@ def _installed_by(ctx: StageContext) -> dict | None:
     if work == out or not ctx.job:
         return None
     if "://" in out:
-        import fsspec
+        from lightdome.stores.capture import store_kind
 
-        if fsspec.core.url_to_fs(work)[0].exists(fsspec.core.url_to_fs(work)[1] + "/zarr.json"):
-            return None
-        from lightdome.stores.capture import group_attrs
-
-        if group_attrs(out) is None:
+        if store_kind(work) is not None or store_kind(out) is None:  # not installed yet, or nothing there
             return None
     elif Path(work).exists() or not (Path(out) / "zarr.json").is_file():
         return None
