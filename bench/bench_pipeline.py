@@ -52,48 +52,62 @@ def make_capture(out: Path, frames: int, scene: str = "can") -> dict:
         return r
 
 
-def run_on_workers(spec: dict, n: int) -> dict:
-    """Submit the job to ``n`` real ``lightdome worker`` processes on Redis and wait for it."""
+def job_on_fresh_workers(spec: dict, n: int, redis_url: str, prefix: str, logs: Path | None = None,
+                         measure=None, poll_s: float = 0.05):
+    """Start ``n`` real ``lightdome worker`` processes (each its own process group; output to
+    ``logs/worker-i.log`` when given), submit the job once they have connected, wait for it, and stop them.
+    Returns (seconds from submit to succeeded, ``measure(procs)`` taken before the workers stop); the key
+    prefix's Redis keys are removed afterwards. SystemExit if the job fails."""
     import signal
     import subprocess
     import sys
-    import uuid
+
+    import redis
 
     from lightdome.pipeline.board import open_board
     from lightdome.pipeline.settings import PipelineSettings
     from lightdome.pipeline.tasks import make_celery, submit
-    from lightdome.stores.btf import BTFStore
 
-    redis_url = os.environ.get("LIGHTDOME_REDIS_URL", "redis://127.0.0.1:6379/0")
-    prefix = f"bench-{uuid.uuid4().hex[:8]}"
     exe = str(Path(sys.executable).parent / "lightdome")
-    procs = [subprocess.Popen([exe, "worker", "--redis", redis_url, "--prefix", prefix, "-c", "1",
-                               "--hostname", f"b{i}@%h", "--loglevel", "WARNING"], start_new_session=True)
-             for i in range(n)]
+    procs = []
+    for i in range(n):
+        out = dict(stdout=open(logs / f"worker-{i}.log", "wb"), stderr=subprocess.STDOUT) if logs else {}
+        procs.append(subprocess.Popen([exe, "worker", "--redis", redis_url, "--prefix", prefix, "-c", "1",
+                                       "--hostname", f"b{i}@%h", "--loglevel", "WARNING"],
+                                      start_new_session=True, **out))
     try:
-        time.sleep(6)  # let the workers import and connect (not counted in the job's stage timings)
+        time.sleep(6)  # let the workers import and connect (not counted in the job's wall time)
         s = PipelineSettings(redis_url=redis_url, prefix=prefix)
         board = open_board(s.board_url, prefix)
         t0 = time.perf_counter()
         job = submit(make_celery(s), board, spec)
         while board.get(job)["state"] not in ("succeeded", "failed", "cancelled"):
-            time.sleep(0.05)
-        job_wall = time.perf_counter() - t0
+            time.sleep(poll_s)
+        wall = time.perf_counter() - t0
         if board.get(job)["state"] != "succeeded":
             raise SystemExit(f"job failed: {board.get(job)['error']}")
-        print(f"job wall {job_wall:.1f} s (submit to succeeded, {n} workers already running)")
-        return BTFStore.open(spec["out"]).quality
+        return wall, (measure(procs) if measure else None)
     finally:
         for p in procs:
             os.killpg(p.pid, signal.SIGTERM)
         for p in procs:
-            p.wait(20)
-        import redis
-
+            p.wait(30)
         r = redis.Redis.from_url(redis_url)
         keys = list(r.scan_iter(f"{prefix}*"))
         if keys:
             r.delete(*keys)
+
+
+def run_on_workers(spec: dict, n: int) -> dict:
+    """Submit the job to ``n`` real ``lightdome worker`` processes on Redis and wait for it."""
+    import uuid
+
+    from lightdome.stores.btf import BTFStore
+
+    redis_url = os.environ.get("LIGHTDOME_REDIS_URL", "redis://127.0.0.1:6379/0")
+    job_wall, _ = job_on_fresh_workers(spec, n, redis_url, f"bench-{uuid.uuid4().hex[:8]}")
+    print(f"job wall {job_wall:.1f} s (submit to succeeded, {n} workers already running)")
+    return BTFStore.open(spec["out"]).quality
 
 
 def main() -> None:

@@ -21,9 +21,6 @@ import argparse
 import json
 import os
 import shutil
-import signal
-import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -80,41 +77,13 @@ def vm_hwm_mib(pgid: int) -> float:
 
 def process(spec: dict, n_workers: int, redis_url: str, logs: Path) -> dict:
     """The job on ``n_workers`` fresh worker processes; returns the quality report plus wall and VmHWM."""
-    import redis
+    from bench_pipeline import job_on_fresh_workers  # bench/ is on sys.path: the scripts run as files
 
-    from lightdome.pipeline.board import open_board
-    from lightdome.pipeline.settings import PipelineSettings
-    from lightdome.pipeline.tasks import make_celery, submit
-
-    prefix = f"{os.environ.get('LIGHTDOME_PREFIX', 'bench')}-scaling-{uuid.uuid4().hex[:8]}"
-    exe = str(Path(sys.executable).parent / "lightdome")
-    procs = [subprocess.Popen([exe, "worker", "--redis", redis_url, "--prefix", prefix, "-c", "1",
-                               "--hostname", f"s{i}@%h", "--loglevel", "WARNING"], start_new_session=True,
-                              stdout=open(logs / f"worker-{i}.log", "wb"), stderr=subprocess.STDOUT)
-             for i in range(n_workers)]
-    try:
-        time.sleep(6)  # let the workers import and connect (not counted in the job's wall time)
-        s = PipelineSettings(redis_url=redis_url, prefix=prefix)
-        board = open_board(s.board_url, prefix)
-        t0 = time.perf_counter()
-        job = submit(make_celery(s), board, spec)
-        while board.get(job)["state"] not in ("succeeded", "failed", "cancelled"):
-            time.sleep(0.1)
-        wall = time.perf_counter() - t0
-        if board.get(job)["state"] != "succeeded":
-            raise SystemExit(f"job failed: {board.get(job)['error']}")
-        hwm = [vm_hwm_mib(p.pid) for p in procs]
-    finally:
-        for p in procs:
-            os.killpg(p.pid, signal.SIGTERM)
-        for p in procs:
-            p.wait(30)
-        r = redis.Redis.from_url(redis_url)
-        keys = list(r.scan_iter(f"{prefix}*"))
-        if keys:
-            r.delete(*keys)
     from lightdome.stores.btf import BTFStore
 
+    prefix = f"{os.environ.get('LIGHTDOME_PREFIX', 'bench')}-scaling-{uuid.uuid4().hex[:8]}"
+    wall, hwm = job_on_fresh_workers(spec, n_workers, redis_url, prefix, logs=logs, poll_s=0.1,
+                                     measure=lambda procs: [vm_hwm_mib(p.pid) for p in procs])
     store = BTFStore.open(spec["out"])
     return {"report": store.quality, "wall": wall, "vm_hwm_mib": hwm, "n_patches": store.n_patches,
             "n_blocks": int(store.attrs["n_blocks"])}
