@@ -233,3 +233,62 @@ def test_a_store_out_of_reach_is_neither_damaged_nor_bad_input(monkeypatch):
     with pytest.raises(EndpointConnectionError):
         stages.open_capture("s3://b/c.zarr")
     assert isinstance(away, tasks.TRANSIENT)
+
+
+def test_a_block_that_lost_its_message_never_writes_over_fill(synth_capture, tmp_path):
+    """A block task whose worker was cut off from Redis while it computed (its message went to another
+    worker, whose copy finished, and fill ran) must not write its block over what fill wrote: it looks again
+    just before writing, in the store and on the board."""
+    import numpy as np
+
+    from lightdome.models.jobs import JobRequest, PipelineParams
+    from lightdome.pipeline import sizing
+    from tests.pipeline.conftest import store_arrays
+
+    out = str(tmp_path / "obj.zarr")
+    spec = JobRequest(capture=synth_capture["capture"], scan=synth_capture["scan"], out=out,
+                      params=PipelineParams(**SMALL, pack=False)).model_dump()
+    ctx = stages.StageContext.of(sizing.resolve(spec))
+    for fn in stages.SEQUENTIAL.values():
+        fn(ctx)
+    nb = int(stages.open_out(ctx).attrs["n_blocks"])
+    for b in range(nb):
+        assert not stages.run_block(ctx, b).get("skipped")
+    stages.fill(ctx)
+    after_fill = store_arrays(out)
+    assert after_fill["samples/filled"].any(), "fill filled nothing: this test would not see it undone"
+
+    # the stale copy: its first look (before computing) found the block not yet done
+    late = stages.run_block(ctx, 0)
+    assert late == {"block": 0, "patches": 0, "skipped": True, "reason": "already in the store"}
+    # the board's word decides when the store has no record of the block (a retry reset it, say)
+    stages.open_out(ctx).group["blocks/done"][0] = False
+    moved_on = stages.run_block(ctx, 0, may_write=lambda: False)
+    assert moved_on["skipped"] and moved_on["reason"] == "the job moved on"
+    now = store_arrays(out)
+    for name, value in after_fill.items():
+        if name != "blocks/done":
+            np.testing.assert_array_equal(now[name], value, err_msg=name)
+
+
+def test_a_late_block_never_moves_the_board_back(redis_url, key_prefix):
+    from lightdome.pipeline.board import open_board
+    from lightdome.pipeline.tasks import _may_write_block
+
+    board = open_board(redis_url, key_prefix)
+    try:
+        board.create("j1", {"out": "/x.zarr"}, 2)
+        spec = {"attempt": board.get("j1").get("attempt", 1)}
+        board.stage_started("j1", "blocks")
+        assert _may_write_block(board.get("j1"), spec)
+        board.block_done("j1", 0)
+        board.block_done("j1", 1)
+        board.stage_started("j1", "fill")
+        board.block_done("j1", 1)  # a late duplicate's report
+        rec = board.get("j1")
+        assert rec["stage"] == "fill" and rec["blocks_done"] == 2
+        assert not _may_write_block(rec, spec)
+        assert not _may_write_block(rec, {"attempt": spec["attempt"] + 1})
+        assert not _may_write_block(None, spec)
+    finally:
+        _clean(redis_url, key_prefix)

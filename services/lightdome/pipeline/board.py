@@ -19,6 +19,7 @@ from lightdome.models.jobs import STAGES
 STAGE_WEIGHTS = {"prepare": 2, "silhouettes": 5, "carve": 5, "align": 13, "patches": 5, "blocks": 65,
                  "fill": 3, "finalise": 2}
 TERMINAL = ("succeeded", "failed", "cancelled")
+LATER_THAN_BLOCKS = STAGES[STAGES.index("blocks") + 1:]
 
 
 class NotRetryable(RuntimeError):
@@ -128,8 +129,9 @@ class JobBoard:
             if rec is None or rec["state"] in TERMINAL:
                 return
             rec["blocks_done"] = n
-            rec["stage"] = "blocks"
-            rec["percent"] = percent_for("blocks", n, rec["n_blocks"], "running")
+            if rec.get("stage") not in LATER_THAN_BLOCKS:  # a late copy of a block never moves the job back
+                rec["stage"] = "blocks"
+                rec["percent"] = percent_for("blocks", n, rec["n_blocks"], "running")
             self._put(job_id, rec)
         self.event(job_id, "block", "blocks", block, message or f"block {block} done ({n}/{rec['n_blocks']})")
 

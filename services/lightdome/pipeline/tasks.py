@@ -141,6 +141,14 @@ def _already_past(rec: dict | None, stage: str) -> bool:
     return current in STAGES and STAGES.index(current) > STAGES.index(stage)
 
 
+def _may_write_block(rec: dict | None, spec: dict) -> bool:
+    """Whether a block of ``spec``'s attempt may still be written: the board (read just before the write; a
+    worker that cannot reach Redis raises instead, and writes nothing) shows that attempt still running and
+    not past its blocks."""
+    return (bool(rec) and rec.get("attempt", 1) == spec.get("attempt", 1)
+            and rec.get("state") not in TERMINAL and not _already_past(rec, "blocks"))
+
+
 def _progress(board: JobBoard, job_id: str):
     def cb(stage: str, fraction: float, message: str = "") -> None:
         if stage != "blocks" and message:
@@ -169,7 +177,12 @@ def _register(app: Celery) -> None:
     @app.task(name="lightdome.pipeline.block", **opts)
     def block_task(self, spec: dict, job_id: str, board_url: str, prefix: str, block: int):
         def work(board):
-            if board.get(job_id) and board.get(job_id)["stage"] != "blocks":
+            rec = board.get(job_id)
+            if _already_past(rec, "blocks"):
+                # a stale copy arriving once fill has begun: every block is durable, and the board must not
+                # go back to "blocks"
+                return {"block": block, "patches": 0, "skipped": True}
+            if rec and rec["stage"] != "blocks":
                 board.stage_started(job_id, "blocks")
             done = stages.open_out(spec).blocks_done()
             if block < done.size and done[block]:
@@ -177,9 +190,13 @@ def _register(app: Celery) -> None:
                 # worker was still on it). Rewriting it now could undo what fill has since written.
                 board.block_done(job_id, block)
                 return {"block": block, "patches": 0, "skipped": True}
-            out = stages.run_block(spec, block)
-            if _same_attempt(board, job_id, spec):  # a retry may have reset the board while this ran
+            out = stages.run_block(spec, block, may_write=lambda: _may_write_block(board.get(job_id), spec))
+            if out.get("reason") == "already in the store":  # another copy of this task wrote it meanwhile
                 board.block_done(job_id, block)
+            elif not out.get("skipped") and _same_attempt(board, job_id, spec):  # a retry may have reset the board
+                board.block_done(job_id, block)
+            if out.get("skipped"):
+                return {"block": block, "patches": 0, "skipped": True}
             return {"block": block, "patches": out.get("patches", 0),
                     **{k: out[k] for k in ("peak_rss_mib", "worker") if k in out}}
         return _guarded(self, spec, job_id, board_url, prefix, "blocks", work)

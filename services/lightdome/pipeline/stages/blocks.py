@@ -5,6 +5,7 @@ write only their own chunks."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -168,8 +169,14 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     return Y, W, dirs, excl, has, (tnl, trv, tnv, thz, tht, thb, tsat)
 
 
-def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop) -> dict:
-    """Extraction, Phong fit, clamp and PCA for patches [block·B, (block+1)·B): writes only that block."""
+def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop,
+              may_write: Callable[[], bool] | None = None) -> dict:
+    """Extraction, Phong fit, clamp and PCA for patches [block·B, (block+1)·B): writes only that block.
+
+    Just before writing, the block is written only if the store does not already hold it and ``may_write()``
+    (the job board's word that the job is still at this attempt's blocks) agrees: a copy of this task that
+    lost its message while it computed (its worker cut off from Redis, the block given to another worker)
+    would otherwise write over what ``fill`` wrote since. Skipped: ``{"skipped": True, "reason": ...}``."""
     ctx = StageContext.of(spec)
     t0 = time.perf_counter()
     params = ctx.params
@@ -238,6 +245,11 @@ def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop)
 
     for name, dtype in QUALITY_ARRAYS.items():
         out[f"quality/{name}"] = q[name].astype(dtype)
+    done = store.blocks_done()
+    if block < done.size and done[block]:
+        return {"block": block, "patches": 0, "skipped": True, "reason": "already in the store"}
+    if may_write is not None and not may_write():
+        return {"block": block, "patches": 0, "skipped": True, "reason": "the job moved on"}
     store.write_block(start, stop, out)
     store.group["blocks/done"][block] = True
     progress("blocks", 1.0, f"block {block}: patches {start}-{stop - 1}")
