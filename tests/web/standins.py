@@ -38,6 +38,7 @@ from lightdome.common.security import token_dependency
 from lightdome.models.jobs import STAGES, JobRequest
 from lightdome.models.render_request import RenderRequest
 from lightdome.models.session import JogRequest, RebootRequest, StartSession
+from lightdome.render.objects import RenameRequest
 from lightdome.stores.capture import CaptureStore
 
 AXES = {"alpha": (1, -180, 180), "beta": (2, -90, 90), "gamma": (3, -180, 180), "lambda": (4, -5, 175)}
@@ -458,7 +459,7 @@ def jobs_router(world: World, auth) -> APIRouter:
     return r
 
 
-def render_router(world: World) -> APIRouter:
+def render_router(world: World, auth) -> APIRouter:
     r = APIRouter()
 
     @r.get("/healthz")
@@ -474,6 +475,26 @@ def render_router(world: World) -> APIRouter:
         if oid not in world.objects:
             raise HTTPException(404, f"unknown object {oid!r}")
         return world.objects[oid]
+
+    # the real service's lightdome.render.objects routes: ObjectChange answers, 404 unknown, 409 name taken
+    @r.delete("/v1/objects/{oid}", dependencies=[Depends(auth)])
+    def delete_object(oid: str):
+        with world.lock:
+            if world.objects.pop(oid, None) is None:
+                raise HTTPException(404, f"unknown object {oid!r}")
+        return {"id": oid, "action": "deleted", "previous_id": None}
+
+    @r.post("/v1/objects/{oid}/rename", dependencies=[Depends(auth)])
+    def rename_object(oid: str, body: RenameRequest):
+        with world.lock:
+            if oid not in world.objects:
+                raise HTTPException(404, f"unknown object {oid!r}")
+            if body.name == oid:
+                raise HTTPException(409, f"object {oid!r} already has that name")
+            if body.name in world.objects:
+                raise HTTPException(409, f"object {body.name!r} exists; choose another name")
+            world.objects[body.name] = {**world.objects.pop(oid), "id": body.name}
+        return {"id": body.name, "action": "renamed", "previous_id": oid}
 
     @r.post("/v1/objects/{oid}/renders")
     def renders(oid: str, req: RenderRequest, alpha: bool = False):
@@ -497,7 +518,7 @@ def create_app(token: str | None, frame_interval: float = 0.15, job_step: float 
     app = FastAPI(title="lightdome stand-in backends")
     app.include_router(rig_router(world, auth), prefix="/rig")
     app.include_router(jobs_router(world, auth), prefix="/jobs")
-    app.include_router(render_router(world), prefix="/render")
+    app.include_router(render_router(world, auth), prefix="/render")
     app.state.world = world
     return app
 

@@ -14,6 +14,7 @@ from fastapi.testclient import TestClient
 from lightdome.models.jobs import JobList, JobStatus
 from lightdome.models.plan import PlanEstimate
 from lightdome.models.session import MeasuredPose, RigHealth, ServoInfo, SessionInfo
+from lightdome.render.objects import ObjectChange
 from lightdome.render.service import Health, ObjectDetail, ObjectList
 from tests.web import real_apis, standins
 
@@ -112,3 +113,9 @@ def test_standin_answers_have_the_real_shapes(client, tmp_path):
     call("render", "GET", "/healthz", Health)
     call("render", "GET", "/v1/objects", ObjectList)
     call("render", "GET", "/v1/objects/obj", ObjectDetail)
+    assert call("render", "POST", "/v1/objects/obj/rename", ObjectChange, json={"name": "obj2"}) == \
+        {"id": "obj2", "action": "renamed", "previous_id": "obj"}
+    assert client.post("/render/v1/objects/obj2/rename", json={"name": "obj2"}).status_code == 409
+    assert call("render", "DELETE", "/v1/objects/obj2", ObjectChange)["action"] == "deleted"
+    assert client.get("/render/v1/objects/obj2").status_code == 404
+    assert client.delete("/render/v1/objects/obj2").status_code == 404
