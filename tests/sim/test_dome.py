@@ -230,3 +230,32 @@ def test_trigger_queue_is_bounded():
     finally:
         gate.set()
         world.close()
+
+
+def test_world_time_scale_sets_the_camera_and_the_servo_emulator():
+    """PUT /v1/world/time_scale: token, the config's bounds (422 with pydantic's sentence), and one value
+    for the world (exposures) and the emulator's clock (moves)."""
+    from fastapi.testclient import TestClient
+
+    from lightdome.sim.dome import DomeSettings, DomeWorld, create_app
+    from lightdome.sim.servos.emulator import ServoEmulator
+
+    world = DomeWorld("can", time_scale=1, width=16, height=12, seed=1)
+    emulator = ServoEmulator(ids=[1, 2, 3, 4], time_scale=1)
+    world.positions, world.emulator = emulator.present_positions, emulator
+    try:
+        c = TestClient(create_app(DomeSettings(token=TOKEN), world))
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        assert c.put("/v1/world/time_scale", json={"time_scale": 20}).status_code == 401
+        r = c.put("/v1/world/time_scale", json={"time_scale": 1e6}, headers=auth)
+        assert r.status_code == 422 and "less than or equal to 1000" in str(r.json()["detail"])
+        assert world.time_scale == 1 and emulator.clock.time_scale == 1
+        r = c.put("/v1/world/time_scale", json={"time_scale": 20}, headers=auth)
+        assert r.status_code == 200, r.text
+        assert r.json()["time_scale"] == 20 and r.json()["emulator_time_scale"] == 20
+        assert world.time_scale == 20 and emulator.clock.time_scale == 20
+        r = c.put("/v1/world/time_scale", json={"time_scale": 0}, headers=auth)
+        assert r.json()["time_scale"] == 0 and all(s.instant for s in emulator.servos)
+        assert c.get("/v1/world").json()["emulator_time_scale"] == 0
+    finally:
+        world.close()

@@ -3,7 +3,7 @@
 ``SimDomeCamera`` and ``SimDomeScanner`` implement the :class:`~lightdome.hardware.protocols.Camera` and
 :class:`~lightdome.hardware.protocols.RangeScanner` protocols over HTTP, so the rig service drives the
 simulated dome exactly as it drives hardware. ``SimDomeWorld`` reaches what only a simulation has:
-removing the object (for background plates) and injecting camera faults.
+removing the object (for background plates), injecting camera faults and the time scale.
 
     cam = SimDomeCamera("http://127.0.0.1:8310")
     frame = cam.capture()            # Frame; frame.meta["angles_deg"] = present α, β, γ, λ
@@ -161,6 +161,10 @@ class SimDomeWorld(_Client):
     def set_lamp(self, on: bool) -> dict:
         """Switch the dome's lamp on or off."""
         return self._call("PUT", "/v1/world/lamp", json={"on": bool(on)}).json()
+
+    def set_time_scale(self, time_scale: float) -> dict:
+        """The dome's time scale: its camera's exposures and its servo emulator's moves (0 = instant)."""
+        return self._call("PUT", "/v1/world/time_scale", json={"time_scale": float(time_scale)}).json()
 
     def set_camera_faults(self, drop_next: int = 0, drop_probability: float = 0.0,
                           lose_frames: list[int] | tuple[int, ...] = ()) -> dict:

@@ -20,6 +20,7 @@ from lightdome.common.settings import ServiceSettings
 from lightdome.hardware.errors import BusError, MoveTimeout, SoftLimitError
 from lightdome.hardware.protocols import HardwareError
 from lightdome.models.api import document_errors, error_responses
+from lightdome.models.dome import TimeScaleRequest
 from lightdome.models.plan import BUILTIN_PLANS, CapturePlan, PlanEstimate, builtin_plan, estimate_plan
 from lightdome.models.rig_config import RigConfig
 from lightdome.models.session import (
@@ -38,7 +39,7 @@ from lightdome.models.session import (
     TorqueRequest,
     TorqueState,
 )
-from lightdome.rig.controller import Conflict, NotFound, RigController
+from lightdome.rig.controller import Conflict, NotFound, RigController, Unavailable
 from lightdome.rig.feed import TOKEN_PATTERN
 
 NAME_PATH = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
@@ -94,6 +95,7 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
     app.add_exception_handler(NotFound, _err(404))
     app.add_exception_handler(Conflict, _err(409))
     app.add_exception_handler(BusError, _err(503))
+    app.add_exception_handler(Unavailable, _err(503))
     app.add_exception_handler(MoveTimeout, _err(504))
     app.add_exception_handler(HardwareError, _err(409))  # servo fault, emergency stop in effect
 
@@ -109,6 +111,19 @@ def create_app(settings: RigSettings | None = None, controller: RigController | 
         c = ctl()
         return RigInfo(config=c.config, state=c.rig_state(), estop=c.driver.estopped, fault=c.fault,
                        active_session=c.active.name if c.active else None)
+
+    @app.put("/v1/rig/time_scale", tags=["rig"], dependencies=[auth], response_model=RigInfo,
+             responses=error_responses(401, 409, 422, 503,
+                                       e409="a session is active, or the rig has no simulated dome (the time "
+                                            "scale exists only there)",
+                                       e422="not a number from 0 to 1000, or a malformed body",
+                                       e503="the simulated dome did not answer"))
+    def set_time_scale(body: TimeScaleRequest) -> RigInfo:
+        """Sim only: virtual seconds per real second (0 = instant, 1 = real time, 20 = twenty times faster)
+        for the whole simulated stack: this rig's configuration, the dome's camera and its servo emulator.
+        409 while a session is active (paused too), and on hardware."""
+        ctl().set_time_scale(body.time_scale)
+        return rig_info()
 
     # ---- servos --------------------------------------------------------------------------------------------
     @app.get("/v1/servos", tags=["servos"], response_model=list[ServoInfo],

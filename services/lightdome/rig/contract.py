@@ -10,5 +10,6 @@ MODELS: dict[str, str] = {
     "JogRequest": "lightdome.models.session:JogRequest",
     "StatusResponse": "lightdome.models.session:StatusResponse",
     "RigEvent": "lightdome.models.session:Event",
+    "TimeScaleRequest": "lightdome.models.dome:TimeScaleRequest",
 }
 APPS: dict[str, str] = {"rig": "lightdome.rig.app:create_app"}

@@ -21,6 +21,7 @@ import numpy as np
 
 from lightdome.common.security import validate_name
 from lightdome.hardware.errors import SoftLimitError
+from lightdome.hardware.protocols import HardwareError
 from lightdome.hardware.servo_driver import ServoDriver
 from lightdome.models.plan import BUILTIN_PLANS, CapturePlan, builtin_plan
 from lightdome.models.rig_config import RigConfig
@@ -40,6 +41,10 @@ ESTOP_IN_EFFECT = ("the emergency stop is in effect: clear it first with Torque 
 
 class Conflict(RuntimeError):
     """The request does not fit the rig's current state (HTTP 409)."""
+
+
+class Unavailable(RuntimeError):
+    """A device the request needs did not answer (HTTP 503)."""
 
 
 class NotFound(KeyError):
@@ -119,7 +124,36 @@ class RigController:
     def ensure_camera(self) -> None:
         if self._camera is None:
             self._camera = devices.make_camera(self.config, pose_source=self._measured_pose)
-            self.world = devices.make_world(self.config)
+            if self.world is None:
+                self.world = devices.make_world(self.config)
+
+    # ---- the simulated dome's time scale ------------------------------------------------------------------
+    def set_time_scale(self, time_scale: float) -> None:
+        """Virtual seconds per real second of the simulated dome (its exposures and its servo emulator's
+        moves) and of this rig's configuration (settle sleeps, move timeouts, ETAs), together.
+
+        Refused (:class:`Conflict`) while a session is active, paused included: its timing and its store's
+        ``time_scale`` were fixed when it started; and on a rig without the simulated dome (``camera.kind``
+        other than ``sim``), where there is no time scale to set. The dome first: if it refuses or does not
+        answer (:class:`Unavailable`), nothing changes here.
+        """
+        with self._lock:
+            s = self.active
+            if s is not None:
+                raise Conflict(f"cannot change the time scale while session {s.name!r} is {s.state}: a "
+                               "running plan's timing must not change under it; let it finish or abort it "
+                               "first")
+            if self.config.camera.kind != "sim":
+                raise Conflict("the time scale exists only on the simulated dome; this rig's camera is "
+                               f"{self.config.camera.kind!r} (camera.kind: sim has one)")
+            if self.world is None:
+                self.world = devices.make_world(self.config)
+            try:
+                self.world.set_time_scale(time_scale)
+            except HardwareError as exc:
+                raise Unavailable(f"the simulated dome did not take the time scale: {exc}") from exc
+            self.config.time_scale = float(time_scale)
+            log.info("time scale %s (rig configuration, dome and servo emulator)", time_scale)
 
     def _measured_pose(self) -> dict[str, float]:
         return {n: s.present_position_deg for n, s in self.driver.last_states().items()}
@@ -424,4 +458,4 @@ class RigController:
         return encode_png(np.asarray(store.group["backgrounds"][index]))
 
 
-__all__ = ["RigController", "Conflict", "NotFound", "SoftLimitError"]
+__all__ = ["RigController", "Conflict", "NotFound", "Unavailable", "SoftLimitError"]

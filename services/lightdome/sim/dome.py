@@ -32,6 +32,8 @@ Endpoints (token = ``Authorization: Bearer`` when the dome has a token):
 ``GET  /v1/world``                            object present, faults, exposure, present angles
 ``PUT  /v1/world/object``              token  ``{"present": false}`` removes the object (plates)
 ``PUT  /v1/world/lamp``                token  ``{"on": false}`` switches the lamp off (dark frames)
+``PUT  /v1/world/time_scale``          token  ``{"time_scale": 20}``: the world's (exposures) and the servo
+                                              emulator's (moves) time scale at once; 0 = instant
 ``PUT  /v1/faults/camera``             token  ``{"drop_next": 2, "drop_probability": 0.1, "lose_frames": [5]}``
 ``DELETE /v1/faults``                  token  clear camera faults
 ``POST /v1/scanner/scan``              token  the scan PLY (``application/octet-stream``)
@@ -62,7 +64,7 @@ from lightdome.common.observability import instrument
 from lightdome.common.security import install_guard, token_dependency
 from lightdome.common.settings import KEEP_ALIVE_S, ServiceSettings
 from lightdome.models.api import document_errors, error_responses
-from lightdome.models.dome import CameraInfo, DomeHealth, ExposureState, ScanTruth
+from lightdome.models.dome import CameraInfo, DomeHealth, ExposureState, ScanTruth, TimeScaleRequest
 from lightdome.models.rig_config import RigConfig
 from lightdome.models.scene import Scene
 
@@ -136,7 +138,9 @@ class WorldStatus(BaseModel):
     angles_deg: dict[str, float]
     emulator: bool
     link: str | None
-    time_scale: float
+    time_scale: float = Field(..., description="virtual seconds per real second of the camera (0: instant)")
+    emulator_time_scale: float | None = Field(None, description="the servo emulator's clock, which times "
+                                              "the moves (None: no emulator in this process)")
     frames: int
 
 
@@ -186,6 +190,7 @@ class DomeWorld:
                                     lamp_distance_mm=s.lamp.distance_mm)
         self.positions = positions
         self.time_scale = float(time_scale)
+        self.emulator = None  # the in-process ServoEmulator (run_dome sets it): its clock follows time_scale
         self.link = link
         self.exposure_ms = s.camera.exposure_ms
         self.object_present = True
@@ -224,6 +229,15 @@ class DomeWorld:
                          "falloff": self.scene.lamp.falloff},
                 "platform": self.scene.platform.described(),
                 "scene": self.scene.name, "scene_json": self.scene.model_dump(mode="json")}
+
+    def set_time_scale(self, time_scale: float) -> None:
+        """The world's time scale (exposures) and the servo emulator's (moves), together."""
+        if not time_scale >= 0:
+            raise ValueError("time_scale must be >= 0")
+        with self._lock:
+            if self.emulator is not None:
+                self.emulator.set_time_scale(time_scale)
+            self.time_scale = float(time_scale)
 
     def _sleep(self, seconds: float) -> None:
         if self.time_scale > 0 and seconds > 0:
@@ -358,6 +372,8 @@ class DomeWorld:
         return WorldStatus(scene=self.scene.name, object_present=self.object_present, lamp_on=self.lamp_on,
                            exposure_ms=self.exposure_ms, camera_faults=self.faults, angles_deg=self.angles(),
                            emulator=self.positions is not None, link=self.link, time_scale=self.time_scale,
+                           emulator_time_scale=(self.emulator.clock.time_scale if self.emulator is not None
+                                                else None),
                            frames=self.frames)
 
 
@@ -492,6 +508,15 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
         w.lamp_on = body.on
         return w.status()
 
+    @app.put("/v1/world/time_scale", tags=["world"], dependencies=[Depends(auth)], response_model=WorldStatus,
+             responses=error_responses(401, 422, e422="not a number from 0 to 1000, or a malformed body"))
+    def set_time_scale(body: TimeScaleRequest) -> WorldStatus:
+        """Virtual seconds per real second for the camera's exposures and the servo emulator's moves (one
+        value for both; 0 = instant). The rig service forwards its PUT /v1/rig/time_scale here."""
+        w = get_world()
+        w.set_time_scale(body.time_scale)
+        return w.status()
+
     @app.put("/v1/faults/camera", tags=["faults"], dependencies=[Depends(auth)], response_model=WorldStatus,
              responses=error_responses(401, 422))
     def set_camera_faults(body: CameraFaults) -> WorldStatus:
@@ -557,6 +582,7 @@ def run_dome(settings: DomeSettings, ready_file: str | None = None) -> None:
     ids = [world.rig.axes[a].id for a in AXIS_NAMES]
     emulator = ServoEmulator(ids=ids, time_scale=settings.time_scale)
     world.positions = emulator.present_positions
+    world.emulator = emulator
     # Build meshes and textures, and render once (Open3D sets up its thread pool on the first raycast,
     # ~0.5 s holding the GIL), before announcing readiness: the first frame then costs what any frame does.
     world.renderer.render_pose(0.0, 0.0, 0.0, 0.0, width=8, height=8)
