@@ -148,6 +148,9 @@ def test_a_wrong_plan_reads_as_a_sentence(page):
 def test_capture_shows_the_time_scale_and_keeps_the_watched_session(page, artifacts_dir):
     page.goto("/#/capture")
     expect(page.locator("#time-scale")).to_have_text("20×")
+    # this rig's camera is the synthetic one: no dome, so no time scale to change (the rig refuses it too)
+    expect(page.locator("#time-scale-set")).to_be_disabled()
+    expect(page.locator("#time-scale-note")).to_contain_text("no simulated dome")
     page.select_option("#plan", "tiny-8")
     page.fill("#session-name", "kept1")
     page.click("#start")

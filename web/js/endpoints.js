@@ -14,6 +14,7 @@ export const RIG = {
   torque: "/v1/torque",              // POST {on}: on clears an emergency stop
   reboot: "/v1/reboot",              // POST {axes: [axis]}
   rig: "/v1/rig",                    // GET: rig configuration (axes, home, time_scale), state, estop, active session
+  timeScale: "/v1/rig/time_scale",   // PUT {time_scale} -> RigInfo (token); sim only, 409 while a session is active
   plans: "/v1/plans",                // GET: built-in plans, {name: description}
   estimate: "/v1/plans/estimate",    // POST {plan} -> PlanEstimate {frames, total_s, ...}; token (inline plans)
   planEstimate: (name) => `/v1/plans/${encodeURIComponent(name)}/estimate`, // GET, built-in plan, no token

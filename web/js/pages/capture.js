@@ -10,6 +10,10 @@ export const FRAMES_PAGE = 96;
 
 export const sessionName = (s) => s.name ?? s.id ?? s.session_id ?? s.session;
 
+// The time scales offered (virtual seconds per real second); the rig's present one is added when it is another.
+const TIME_SCALES = [[0, "0 (instant)"], [1, "1× (real time)"], [5, "5×"], [20, "20×"], [100, "100×"]];
+const fmtTimeScale = (ts) => (typeof ts === "number" ? (ts === 0 ? "0 (instant)" : `${fmtNum(ts, ts < 10 ? 1 : 0)}×`) : "–");
+
 export function mount(main, ctx, [linked] = []) {
   // The dome's scene is fixed when the dome starts (`lightdome sim dome --scene`): shown, not chosen.
   const sceneOut = h("output", { id: "scene" }, ctx.config.scene || "unknown");
@@ -19,8 +23,14 @@ export function mount(main, ctx, [linked] = []) {
   const estimate = h("p", { id: "estimate", "aria-live": "polite" }, "Pick a plan to see its frame count and duration.");
   const startBtn = h("button", { type: "button", class: "primary", id: "start", onclick: start }, "Start capture");
   const formErr = h("p", { class: "error", role: "alert", id: "capture-error" });
-  // The time scale is the whole simulated stack's (servo emulator, dome, rig), set when it starts.
+  // The time scale is the whole simulated stack's (servo emulator, dome, rig): the rig forwards a new one to
+  // the dome (PUT /v1/rig/time_scale); not while a session is active, and only with the simulated dome.
   const timeScale = h("output", { id: "time-scale" }, "–");
+  const tsChoice = h("select", { id: "time-scale-choice", "aria-label": "new time scale" },
+    ...TIME_SCALES.map(([v, label]) => h("option", { value: String(v) }, label)));
+  const tsSet = h("button", { type: "button", id: "time-scale-set", onclick: setTimeScale }, "Set");
+  const tsNote = h("span", { class: "muted", id: "time-scale-note" });
+  const tsErr = h("p", { class: "error", role: "alert", id: "time-scale-error" });
   const estopBox = h("div", { class: "estop-state active", id: "capture-estop", role: "status", hidden: true },
     h("p", {}, ESTOP_TEXT), h("a", { href: "#/rig" }, "Clear it on the Rig page"));
 
@@ -53,8 +63,11 @@ export function mount(main, ctx, [linked] = []) {
         h("p", {}, h("label", { for: "plan" }, "Plan "), planSel),
         h("p", {}, h("label", { for: "plan-json" }, "Or a plan as JSON"), h("br"), planText),
         h("p", {}, h("label", { for: "session-name" }, "Session name "), nameIn),
-        simOnly ? h("p", {}, h("label", { for: "time-scale" }, "Time scale "), timeScale,
-          h("span", { class: "muted" }, " virtual seconds per real second, for the whole simulated stack (set at its start: lightdome up --time-scale)")) : null,
+        simOnly ? h("div", { id: "time-scale-control" },
+          h("p", { class: "row" }, h("span", {}, "Time scale ", timeScale), h("label", { for: "time-scale-choice" }, "change to"),
+            tsChoice, tsSet, tsNote),
+          h("p", { class: "muted" }, "Virtual seconds per real second for the whole simulated stack (servo emulator, dome, rig)."),
+          tsErr) : null,
         estimate, h("div", { class: "row" }, startBtn), formErr),
       h("div", { class: "card", id: "session-card" },
         h("h2", {}, "Session ", h("span", { id: "session-id" }, ""), " ", stateEl, " ", streamState),
@@ -82,8 +95,38 @@ export function mount(main, ctx, [linked] = []) {
     estopBox.hidden = !estopped;
     startBtn.disabled = estopped;
     startBtn.title = estopped ? "blocked while the E-STOP is in effect" : "";
+    showTimeScale(info);
+  }
+
+  let tsChosen = false; // the user picked a value not set yet: the poll leaves the choice alone
+  function showTimeScale(info) {
     const ts = info?.config?.time_scale;
-    timeScale.textContent = typeof ts === "number" ? (ts === 0 ? "0 (instant)" : `${fmtNum(ts, ts < 10 ? 1 : 0)}×`) : "–";
+    timeScale.textContent = fmtTimeScale(ts);
+    if (typeof ts === "number" && !tsChosen) {
+      if (![...tsChoice.options].some((o) => Number(o.value) === ts)) tsChoice.append(h("option", { value: String(ts) }, fmtTimeScale(ts)));
+      tsChoice.value = [...tsChoice.options].find((o) => Number(o.value) === ts).value;
+    }
+    // refused by the rig anyway; said here before anyone tries
+    const why = !info ? "the rig service is unavailable"
+      : info.config?.camera?.kind !== "sim" ? "this rig has no simulated dome (camera kind " + (info.config?.camera?.kind ?? "?") + ")"
+      : info.active_session ? `blocked while session ${info.active_session} is active`
+      : "";
+    tsChoice.disabled = tsSet.disabled = Boolean(why);
+    tsNote.textContent = why;
+    tsSet.title = why;
+  }
+
+  async function setTimeScale() {
+    tsErr.textContent = "";
+    tsSet.disabled = true;
+    try {
+      const info = await call("rig", RIG.timeScale, { method: "PUT", body: { time_scale: Number(tsChoice.value) }, action: true });
+      tsChosen = false;
+      showTimeScale(info);
+    } catch (e) {
+      showError(e, tsErr);
+      await refreshRig();
+    }
   }
 
   function planBody() {
@@ -137,6 +180,7 @@ export function mount(main, ctx, [linked] = []) {
       startBtn.disabled = true;
       const s = await call("rig", RIG.sessions, { body, action: true });
       watch(sessionName(s) || name, s);
+      refreshRig(); // the time scale is fixed while it runs
     } catch (e) {
       showError(e, formErr);
     } finally {
@@ -262,6 +306,7 @@ export function mount(main, ctx, [linked] = []) {
 
   planSel.addEventListener("change", () => { planText.value = ""; updateEstimate(); });
   planText.addEventListener("change", updateEstimate);
+  tsChoice.addEventListener("change", () => { tsChosen = true; tsErr.textContent = ""; });
   pauseBtn.disabled = resumeBtn.disabled = abortBtn.disabled = true;
   loadChoices();
   refreshRig();
@@ -270,7 +315,7 @@ export function mount(main, ctx, [linked] = []) {
   // Events say *that* something changed; the status call says what, so a missed event loses nothing.
   let lastState = null;
   live = stream(api("rig", RIG.events), {
-    progress: update, state: () => { update(); refreshSessions(); }, fault: update,
+    progress: update, state: () => { update(); refreshSessions(); refreshRig(); }, fault: update,
     estop: () => { update(); refreshRig(); },
   }, (st) => {
     streamState.textContent = st === "open" ? "· live" : st === "reconnecting" ? "· reconnecting…" : "";
