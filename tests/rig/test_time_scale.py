@@ -100,7 +100,8 @@ def test_the_rig_sets_the_time_scale_of_the_dome_and_its_servo_emulator(stack):
 def test_the_time_scale_needs_the_token_and_a_number_from_0_to_1000(stack):
     before = stack.client.get("/v1/rig").json()["config"]["time_scale"]
     assert stack.put({"time_scale": 5}, auth=False).status_code == 401
-    for body, words in [({"time_scale": -1}, "greater than or equal to 0"),
+    for body, words in [({"time_scale": -1}, "greater than or equal to 0.01"),
+                        ({"time_scale": 1e-300}, "greater than or equal to 0.01"),  # an exposure for ever
                         ({"time_scale": 1001}, "less than or equal to 1000"),
                         ({"time_scale": "fast"}, "valid number"),
                         ({"time_scale": 5, "extra": 1}, "Extra inputs"),

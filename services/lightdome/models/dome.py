@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from lightdome.models.rig_config import PlatformConfig
+from lightdome.models.rig_config import PlatformConfig, TimeScale
 from lightdome.models.scene import Scene
 
 
@@ -55,9 +55,9 @@ class TimeScaleRequest(BaseModel):
     """PUT /v1/world/time_scale (the dome) and PUT /v1/rig/time_scale (the rig, which forwards it)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    time_scale: float = Field(..., ge=0, le=1000, description="virtual seconds per real second of the "
-                              "simulated dome (1 = real time, 20 = twenty times faster, 0 = instant); the "
-                              "bounds of the rig configuration's time_scale")
+    time_scale: TimeScale = Field(..., description="virtual seconds per real second of the simulated dome "
+                                  "(1 = real time, 20 = twenty times faster, 0 = instant; else 0.01 to 1000): "
+                                  "the bounds of the rig configuration's time_scale")
 
 
 class ScanTruth(BaseModel):

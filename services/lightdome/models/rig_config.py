@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -14,6 +14,12 @@ CENTER_TICK = 2048
 VELOCITY_UNIT_RPM = 0.229  # Profile Velocity unit
 ACCELERATION_UNIT_RPM2 = 214.577  # Profile Acceleration unit (rev/min²)
 UNLIMITED_VELOCITY_RPM = 46.0  # XM430-W350 no-load speed at 12 V, used when Profile Velocity is 0
+
+
+# 0 (instant) or at least 0.01: a positive scale near 0 would make one exposure or move last for ever
+TimeScale = Annotated[Annotated[float, Field(ge=0.01, le=1000)] | Literal[0], Field(
+    description="virtual seconds per real second of the simulated dome: 0 (instant) or 0.01 to 1000 "
+    "(1 = real time, 20 = twenty times faster)")]
 
 
 def wall_seconds(modelled_s: float, time_scale: float) -> float:
@@ -143,9 +149,9 @@ class RigConfig(BaseModel):
     home: dict[Literal["alpha", "beta", "gamma", "lambda"], float] = Field(
         default_factory=lambda: {"alpha": 0.0, "beta": 0.0, "gamma": 0.0, "lambda": 30.0},
         description="pose (degrees) that `home` moves to")
-    time_scale: float = Field(1.0, ge=0, le=1000, description="sim only: the dome's virtual seconds per real "
-                              "second (1 = real time, 10 = ten times faster, 0 = instant); the driver "
-                              "scales its move timeouts by it")
+    time_scale: TimeScale = Field(1.0, description="sim only: the dome's virtual seconds per real second (1 = "
+                                  "real time, 10 = ten times faster, 0 = instant; else at least 0.01); the "
+                                  "driver scales its move timeouts by it")
     move_timeout_margin_s: float = Field(2.0, gt=0, description="extra seconds a move may take beyond its "
                                          "modelled duration before it is a timeout")
 

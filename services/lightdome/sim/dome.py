@@ -65,7 +65,7 @@ from lightdome.common.security import install_guard, token_dependency
 from lightdome.common.settings import KEEP_ALIVE_S, ServiceSettings
 from lightdome.models.api import document_errors, error_responses
 from lightdome.models.dome import CameraInfo, DomeHealth, ExposureState, ScanTruth, TimeScaleRequest
-from lightdome.models.rig_config import RigConfig
+from lightdome.models.rig_config import RigConfig, TimeScale
 from lightdome.models.scene import Scene
 
 log = logging.getLogger(__name__)
@@ -80,7 +80,7 @@ class DomeSettings(ServiceSettings):
     scene: str = Field("can", description="built-in scene name or scene file")
     rig_config: str | None = Field(None, description="rig configuration file (axes, ticks ↔ degrees)")
     link: str = Field("/tmp/lightdome-servos", description="pty link of the servo emulator")
-    time_scale: float = Field(1.0, ge=0, description="virtual time per real time (0: instant)")
+    time_scale: TimeScale = Field(1.0, description="virtual time per real time (0: instant; else 0.01 to 1000)")
     width: int | None = Field(None, ge=8, le=4096, description="override the scene camera's width")
     height: int | None = Field(None, ge=8, le=4096, description="override the scene camera's height")
     seed: int | None = Field(None, description="camera noise seed (None: fresh noise)")
