@@ -8,6 +8,7 @@ import numpy as np
 
 from lightdome.core.camera import PinholeCamera
 from lightdome.core.conventions import object_rotation
+from lightdome.stores.raycast import raycast_scene
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -58,17 +59,6 @@ def hull_masks(occ: np.ndarray, g: np.ndarray, cam: PinholeCamera, poses: np.nda
         m[v[ok], u[ok]] = 1
         out[i] = cv2.morphologyEx(cv2.dilate(m, k), cv2.MORPH_CLOSE, k) > 0
     return out
-
-
-def raycast_scene(vertices: np.ndarray, faces: np.ndarray, *more: tuple[np.ndarray, np.ndarray]):
-    """An Open3D ray-casting scene of a triangle mesh (and of further ``(vertices, faces)`` occluders)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    for v, f in ((vertices, faces), *more):
-        if len(f):
-            scene.add_triangles(o3d.core.Tensor(np.asarray(v, np.float32)), o3d.core.Tensor(np.asarray(f, np.uint32)))
-    return scene
 
 
 def render_masks(vertices, faces, cam: PinholeCamera, poses: np.ndarray, step: int = 1) -> np.ndarray:

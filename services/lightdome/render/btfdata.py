@@ -19,6 +19,7 @@ from lightdome.core import interp, shading
 from lightdome.core.deform import reference_bbox
 from lightdome.stores.btf import BTFStore, NotABTFStore
 from lightdome.stores.damage import DamagedStore
+from lightdome.stores.raycast import raycast_scene
 
 __all__ = ["BTFData", "Coverage", "StoreCache", "NotABTFStore", "DamagedStore", "REQUIRED_ARRAYS", "captured_directions", "coverage", "load_btf"]
 
@@ -172,7 +173,7 @@ class BTFData:
         """Open3D ray-casting scene of the undeformed mesh (for shadows), built once."""
         with self._lock:
             if getattr(self, "_rest_scene", None) is None:
-                self._rest_scene = ray_scene(self.vertices, self.faces)
+                self._rest_scene = raycast_scene(self.vertices, self.faces)
             return self._rest_scene
 
     def captured_directions(self) -> tuple[np.ndarray, np.ndarray]:
@@ -255,16 +256,6 @@ def coverage(view_dirs: np.ndarray, light_dirs: np.ndarray, request, threshold_d
         light.append(float(to_light.min()))
         pair.append(float(np.maximum(to_light, to_view).min()))
     return Coverage(view=float(to_view.min()), light=light, pair=pair, threshold=float(threshold_deg))
-
-
-def ray_scene(vertices: np.ndarray, faces: np.ndarray):
-    """An Open3D RaycastingScene of a triangle mesh (shadow rays)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
-    return scene
 
 
 def _face_patch_from_texels(texel_face: np.ndarray, texel_ok: np.ndarray, n_faces: int,

@@ -31,9 +31,10 @@ from lightdome.core.camera import PinholeCamera
 from lightdome.core.conventions import normalize
 from lightdome.core.deform import deform_points
 from lightdome.models.render_request import RenderRequest
+from lightdome.stores.raycast import raycast_scene
 
 from . import kernels
-from .btfdata import BTFData, ray_scene
+from .btfdata import BTFData
 from .raster import Rasterizer
 
 # How far outside its patch grid (in texels) a surface point may map before we look up the nearest texel
@@ -268,7 +269,7 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     shadow = np.ones((len(pix), L))
     if req.options.shadows:
         diag = float(np.linalg.norm(data.bbox[1] - data.bbox[0]))
-        scene = data.rest_ray_scene() if not deformed else ray_scene(geo.verts, data.faces)
+        scene = data.rest_ray_scene() if not deformed else raycast_scene(geo.verts, data.faces)
         shadow = _shadow_mask(scene, kernels.shadow_rays(x_def, fn2, kind, lvec, 1e-3 * diag), kind)
     if data.texel_phong and deformed:
         from lightdome.core.deform import vertex_normals

@@ -23,6 +23,7 @@ import numpy as np
 from lightdome.core.camera import PinholeCamera
 from lightdome.core.conventions import lamp_position, object_rotation
 from lightdome.stores.capture import CaptureStore
+from lightdome.stores.raycast import raycast_scene
 
 
 def blob_mesh(radius: float = 30.0, n_lat: int = 24, n_lon: int = 48):
@@ -89,9 +90,7 @@ def render_views(vertices, faces, camera: PinholeCamera, poses: np.ndarray, *, l
     """Images (N,H,W,3) uint8 and true masks (N,H,W) of the object under poses (N,4) α β γ λ (deg)."""
     import open3d as o3d
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    scene = raycast_scene(vertices, faces)
     origin, dirs = camera.pixel_rays()
     H, W = camera.height, camera.width
     rng = np.random.default_rng(seed)

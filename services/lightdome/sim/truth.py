@@ -35,6 +35,7 @@ from lightdome.models.scene import MaterialSpec, Scene
 from lightdome.sim.scenes import load_scene
 from lightdome.sim.shapes import SceneMesh, build_object_mesh, build_platform_mesh
 from lightdome.sim.textures import Texture
+from lightdome.stores.raycast import mesh_scene
 
 LABEL_BACKDROP, LABEL_OBJECT, LABEL_PLATFORM = 0, 1, 2
 _EPS_MM = 0.05  # shadow-ray origin offset along the geometric normal
@@ -253,16 +254,13 @@ class TruthRenderer:
 
         H, W = cam.height, cam.width
         origin, all_dirs = self._pixel_rays(cam)
-        rs = o3d.t.geometry.RaycastingScene()
-        geoms = {}
+        parts = {}
         if obj is not None:
-            gid = rs.add_triangles(o3d.core.Tensor(obj[0].astype(np.float32)),
-                                   o3d.core.Tensor(self.mesh.faces.astype(np.uint32)))
-            geoms[gid] = "object"
+            parts["object"] = (obj[0], self.mesh.faces)
         if plat is not None:
-            gid = rs.add_triangles(o3d.core.Tensor(plat[0].astype(np.float32)),
-                                   o3d.core.Tensor(self.platform.faces.astype(np.uint32)))
-            geoms[gid] = "platform"
+            parts["platform"] = (plat[0], self.platform.faces)
+        rs, ids = mesh_scene(parts.values())
+        geoms = {gid: what for gid, what in zip(ids, parts, strict=True) if gid is not None}
         linear = np.broadcast_to(background.astype(np.float32), (H * W, 3)).copy()
         labels = np.zeros(H * W, np.uint8)
         depth = np.full(H * W, np.inf, np.float32)
