@@ -24,6 +24,13 @@ from lightdome.core.reflectance import half_vector_terms, texel_phong_factors
 from lightdome.stores import damage
 from lightdome.stores.capture import software_versions
 from lightdome.stores.damage import DamagedStore  # noqa: F401 (re-exported)
+from lightdome.stores.derived import (  # noqa: F401 (re-exported: packing, tests)
+    DERIVE_TOLERANCE,
+    DERIVED,
+    closest_barycentric,
+    derive,
+    grid_points,
+)
 
 BTF_VERSION = 1
 PHONG_FORMULA = ("I = kd*max(n.l,0)*D + ks*max(r.v,0)^p + mean + sum_k coeffs[p,m,k]*basis[p,k]; "
@@ -109,62 +116,6 @@ def _scale_dtype(scale: np.ndarray) -> np.ndarray:
     if np.all(np.isfinite(s16)) and np.all(np.abs(s16.astype(np.float64) / scale - 1) < 2e-3):
         return s16
     return scale.astype(np.float32)
-
-
-# arrays a packed store may keep without chunks, derived on reading from the others (docs/stores.md,
-# "Storage"): the array's attribute ``derived`` says from what
-DERIVED = {
-    "patches/texel_face": "the mesh face closest to the texel's grid point (patches/uv_origin, uv_axes), -1 where "
-                          "that closest point is farther than half the patch side |uv_axes[0]| from it",
-    "patches/texel_bary": "closest point of the texel's grid point (patches/uv_origin, uv_axes) in its face "
-                          "patches/texel_face (1/3 each where the face is -1)",
-    "patches/texel_position": "sum_k texel_bary[k] * mesh/vertices[mesh/faces[texel_face]][k] (0 where the face "
-                              "is -1)",
-    "patches/texel_normal": "unit(sum_k texel_bary[k] * mesh/vertex_normals[mesh/faces[texel_face]][k]) (the "
-                            "patch normal where the face is -1)",
-    "samples/dirs": "local angles in patches/frame of the unit vectors from patches/centre to "
-                    "samples/lamp_position[m] (θl, φl) and samples/camera_position[m] (θv, φv)",
-}
-# how close a derived array must come to the stored one for pack to drop its chunks
-# (face: the distance between the texel's points on either face, where they differ; bary: where they do not)
-DERIVE_TOLERANCE = {"patches/texel_face": 0.05, "patches/texel_bary": 1e-3, "patches/texel_position": 0.05,
-                    "patches/texel_normal": 0.2, "samples/dirs": 0.05}  # mm, barycentric, mm, degrees, degrees
-
-
-def grid_points(uv_origin: np.ndarray, uv_axes: np.ndarray, S: int) -> np.ndarray:
-    """(P, S, S, 3) texel grid points: origin + (j+½)/S·axes[0] + (i+½)/S·axes[1]."""
-    f = (np.arange(S) + 0.5) / S
-    o, a = np.asarray(uv_origin, np.float64), np.asarray(uv_axes, np.float64)
-    return (o[:, None, None] + f[None, None, :, None] * a[:, None, None, 0]
-            + f[None, :, None, None] * a[:, None, None, 1])
-
-
-def closest_barycentric(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(N, 3) barycentric coordinates of the closest point to x (N, 3) in the triangles tri (N, 3, 3)."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    e0, e1, d = b - a, c - a, x - a
-    d00, d01, d11 = np.sum(e0 * e0, 1), np.sum(e0 * e1, 1), np.sum(e1 * e1, 1)
-    d20, d21 = np.sum(d * e0, 1), np.sum(d * e1, 1)
-    den = d00 * d11 - d01 * d01
-    den = np.where(np.abs(den) > 1e-30, den, 1e-30)
-    v = (d11 * d20 - d01 * d21) / den
-    w = (d00 * d21 - d01 * d20) / den
-    out = np.stack([1 - v - w, v, w], 1)
-    outside = (out < 0).any(1)
-    if outside.any():  # the nearest point of the three edges
-        xo, ao, bo, co = x[outside], a[outside], b[outside], c[outside]
-        best_d = np.full(len(xo), np.inf)
-        best = np.zeros((len(xo), 3))
-        for (p, q, i, j) in ((ao, bo, 0, 1), (bo, co, 1, 2), (co, ao, 2, 0)):
-            e = q - p
-            t = np.clip(np.sum((xo - p) * e, 1) / np.maximum(np.sum(e * e, 1), 1e-30), 0, 1)
-            dist = np.sum((p + t[:, None] * e - xo) ** 2, 1)
-            take = dist < best_d
-            bc = np.zeros((len(xo), 3))
-            bc[:, i], bc[:, j] = 1 - t, t
-            best[take], best_d[take] = bc[take], dist[take]
-        out[outside] = best
-    return out
 
 
 def quantise_affine(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int
@@ -302,53 +253,8 @@ class BTFStore:
     def _derived(self, name: str) -> np.ndarray:
         """A :data:`DERIVED` array computed from the arrays it derives from (cached, float32)."""
         cache = self.__dict__.setdefault("_derived_cache", {})
-        if name in cache:
-            return cache[name]
-        if name == "samples/dirs":
-            from lightdome.core.conventions import local_angles
-
-            frame = np.asarray(self._a("patches/frame"), np.float64)[:, None]  # (P, 1, 3, 3)
-            centre = np.asarray(self._a("patches/centre"), np.float64)[:, None]
-            lamp = np.asarray(self._a("samples/lamp_position"), np.float64).reshape(1, -1, 3)
-            cam = np.asarray(self._a("samples/camera_position"), np.float64).reshape(1, -1, 3)
-            out = np.stack([*local_angles(frame, lamp - centre), *local_angles(frame, cam - centre)], -1)
-        elif name == "patches/texel_face":
-            import open3d as o3d
-
-            axes = np.asarray(self._a("patches/uv_axes"), np.float64)
-            S = self.patch_size
-            grid = grid_points(self._a("patches/uv_origin"), axes, S).reshape(-1, 3).astype(np.float32)
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(o3d.core.Tensor(np.asarray(self._a("mesh/vertices"), np.float32)),
-                                o3d.core.Tensor(np.asarray(self._a("mesh/faces"), np.uint32)))
-            ans = scene.compute_closest_points(o3d.core.Tensor(grid))
-            prim = ans["primitive_ids"].numpy().astype(np.int64)
-            side = np.repeat(np.linalg.norm(axes[:, 0], axis=1), S * S)
-            far = np.linalg.norm(ans["points"].numpy().astype(np.float64) - grid, axis=1) > 0.5 * side
-            cache[name] = np.where(far, -1, prim).astype(np.int32).reshape(-1, S, S)
-            return cache[name]
-        else:
-            face = np.asarray(self._a("patches/texel_face"), np.int64)
-            ok = face >= 0
-            P, S = face.shape[:2]
-            verts = np.asarray(self._a("mesh/vertices"), np.float64)
-            faces = np.asarray(self._a("mesh/faces"), np.int64)
-            bary = (np.asarray(self._a("patches/texel_bary"), np.float64) if name != "patches/texel_bary"
-                    else None)
-            if bary is None:
-                grid = grid_points(self._a("patches/uv_origin"), self._a("patches/uv_axes"), S)
-                bary = np.full((P, S, S, 3), 1 / 3)
-                bary[ok] = closest_barycentric(grid[ok], verts[faces[face[ok]]])
-                out = bary
-            elif name == "patches/texel_position":
-                out = np.zeros((P, S, S, 3))
-                out[ok] = np.einsum("nk,nkj->nj", bary[ok], verts[faces[face[ok]]])
-            else:  # texel_normal
-                vn = np.asarray(self._a("mesh/vertex_normals"), np.float64)
-                out = np.broadcast_to(np.asarray(self._a("patches/frame"), np.float64)[:, None, None, 2],
-                                      (P, S, S, 3)).copy()
-                out[ok] = normalize(np.einsum("nk,nkj->nj", bary[ok], vn[faces[face[ok]]]))
-        cache[name] = out.astype(np.float32)
+        if name not in cache:
+            cache[name] = derive(self, name)
         return cache[name]
 
     def has(self, name: str) -> bool:
