@@ -220,6 +220,39 @@ class BTFStore:
         for name, value in arrays.items():
             self.group[name][start:stop] = np.asarray(value)
 
+    def init_texel_observations(self) -> None:
+        """Create ``samples/texel_observations`` (P, S, S) int16, 0: the valid samples that observed each texel,
+        written by the blocks with their rows (0: never seen, the fill stage's input)."""
+        P, S, B = self.n_patches, self.patch_size, self.block_size
+        self.group.create_array("samples/texel_observations", shape=(P, S, S), chunks=(B, S, S), dtype="int16",
+                                fill_value=0, overwrite=True)
+
+    def write_patch_layout(self, **arrays: np.ndarray) -> None:
+        """Write whole ``patches/<name>`` arrays (texel_face, texel_bary, ..., centre) created by :meth:`init_arrays`."""
+        for name, value in arrays.items():
+            self.group[f"patches/{name}"][...] = value
+
+    def write_hull(self, vertices: np.ndarray, faces: np.ndarray, occupancy: np.ndarray, grid: dict) -> None:
+        """The visual hull: its mesh, the carved voxels and their grid (``attrs.hull_grid``)."""
+        self.write_array("hull/vertices", vertices)
+        self.write_array("hull/faces", faces)
+        self.write_array("hull/occupancy", occupancy)
+        self.update_attrs(hull_grid=grid)
+
+    def mark_block_done(self, block: int) -> None:
+        """Mark ``block`` written (``blocks/done``), after its :meth:`write_block`."""
+        self.group["blocks/done"][block] = True
+
+    def write_fill(self, coeffs: np.ndarray, filled: np.ndarray) -> None:
+        """The fill stage's coefficients (P, M, K) and which samples it filled (P, M)."""
+        self.group["pca/coeffs"][...] = coeffs
+        self.group["samples/filled"][...] = filled
+
+    def write_phong(self, **arrays: np.ndarray) -> None:
+        """Write whole ``phong/<name>`` arrays (kd, ks, p, diffuse, lobe) as stored (:meth:`phong_arrays`)."""
+        for name, value in arrays.items():
+            self.group[f"phong/{name}"][...] = value
+
     def update_attrs(self, **kw) -> None:
         self.group.attrs.update(kw)
 
@@ -390,6 +423,57 @@ class BTFStore:
 
     def blocks_done(self) -> np.ndarray:
         return self._a("blocks/done") if self.has("blocks/done") else np.zeros(0, bool)
+
+    def block_layout(self, start: int, stop: int,
+                     names=("texel_position", "texel_normal", "texel_face", "frame", "centre")) -> dict:
+        """The ``patches/<name>`` rows [start, stop) of a block of patches (:attr:`patch_layout`: all rows)."""
+        return {n: self._a(f"patches/{n}", slice(start, stop)) for n in names}
+
+    def neighbours(self) -> list[np.ndarray]:
+        """The patches adjacent to each patch (``patches/neighbours`` without its -1 padding)."""
+        return [x[x >= 0] for x in self._a("patches/neighbours")]
+
+    def pca_arrays(self) -> dict[str, np.ndarray]:
+        """Whole ``pca/rank`` (P,), ``pca/coeffs`` (P, M, K) and ``pca/basis`` (P, K, S, S, 3), padded to
+        max_rank (:meth:`basis`, :meth:`coeffs`: one patch's, cut to its rank)."""
+        return {n: self._a(f"pca/{n}") for n in ("rank", "coeffs", "basis")}
+
+    def phong_arrays(self, *names: str) -> dict[str, np.ndarray]:
+        """``phong/<name>`` as stored (kd, ks, p, diffuse, lobe by default; :attr:`phong` maps diffuse and lobe
+        to model indices)."""
+        return {n: self._a(f"phong/{n}") for n in names or ("kd", "ks", "p", "diffuse", "lobe")}
+
+    def texel_observations(self) -> np.ndarray:
+        """(P, S, S) valid samples that observed each texel (:meth:`init_texel_observations`)."""
+        return self._a("samples/texel_observations")
+
+    def quality_arrays(self) -> dict[str, np.ndarray]:
+        """The per-patch quality figures of the block tasks: ``quality/<name>`` for :data:`QUALITY_ARRAYS`."""
+        return {n: self._a(f"quality/{n}") for n in QUALITY_ARRAYS}
+
+    def exclusions(self) -> np.ndarray:
+        """(P, len(EXCLUSION_KINDS)) texel samples left out per patch and reason (``samples/excluded``)."""
+        return self._a("samples/excluded")
+
+    def silhouette_masks(self) -> np.ndarray:
+        """(N, H, W) bool: the object's pixels in each captured frame (the silhouettes, refined by carve)."""
+        return self._a("silhouettes/masks")
+
+    def hull(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(vertices (V, 3) float32 mm, faces (F, 3) int32, occupancy (R, R, R) bool) of the visual hull
+        (:meth:`write_hull`; its grid: ``attrs.hull_grid``)."""
+        return self._a("hull/vertices"), self._a("hull/faces"), self._a("hull/occupancy")
+
+    def sample_positions(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(camera (M, 3), lamp (M, 3)) positions of each sample in the object frame, None in stores without
+        ``samples/camera_position`` and ``samples/lamp_position``."""
+        if not (self.has("samples/camera_position") and self.has("samples/lamp_position")):
+            return None
+        return self._a("samples/camera_position"), self._a("samples/lamp_position")
+
+    def measured_poses(self) -> np.ndarray:
+        """(N, 4) α, β, γ, λ (degrees) measured at each captured frame (``poses/measured``)."""
+        return self._a("poses/measured")
 
     # ---- bytes: what a renderer needs against what was captured ------------------------------------------
     def _listing(self) -> dict[str, int]:

@@ -68,9 +68,9 @@ def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     scan = load_scan(ctx.scan)
     sv = np.asarray(scan.vertices, dtype=np.float64)
     sf = np.asarray(scan.triangles, dtype=np.int32)
-    hv = np.asarray(store.group["hull/vertices"][...], np.float64)
-    hf = np.asarray(store.group["hull/faces"][...])
-    masks = np.asarray(store.group["silhouettes/masks"][...])
+    hv, hf, occ = store.hull()
+    hv = np.asarray(hv, np.float64)
+    masks = store.silhouette_masks()
     extent = float(np.linalg.norm(hv.max(0) - hv.min(0)))
     voxel = extent / 40.0
     scan_scene = raycast_scene(sv, sf)
@@ -148,7 +148,6 @@ def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
         figures.update(alignment_errors(T, truth["T"], sv, true_v, true_f))
         figures["true_surface"] = source
     # hull IoU: carved occupancy vs the true (or, without truth, the aligned) mesh voxelised on the same grid
-    occ = np.asarray(store.group["hull/occupancy"][...])
     grid = store.attrs["hull_grid"]
     res, half = grid["resolution"], grid["half_mm"]
     g = (np.arange(res) + 0.5) / res * 2 * half - half

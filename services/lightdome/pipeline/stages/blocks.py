@@ -63,14 +63,14 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     import open3d as o3d
 
     params = as_params(params)
-    g = store.group
     S = store.patch_size
     T = S * S
-    pos = np.asarray(g["patches/texel_position"][start:stop], np.float64).reshape(-1, T, 3)
-    nrm = np.asarray(g["patches/texel_normal"][start:stop], np.float64).reshape(-1, T, 3)
-    has = np.asarray(g["patches/texel_face"][start:stop]).reshape(-1, T) >= 0
-    frame = np.asarray(g["patches/frame"][start:stop], np.float64)
-    centre = np.asarray(g["patches/centre"][start:stop], np.float64)
+    lay = store.block_layout(start, stop)
+    pos = np.asarray(lay["texel_position"], np.float64).reshape(-1, T, 3)
+    nrm = np.asarray(lay["texel_normal"], np.float64).reshape(-1, T, 3)
+    has = lay["texel_face"].reshape(-1, T) >= 0
+    frame = np.asarray(lay["frame"], np.float64)
+    centre = np.asarray(lay["centre"], np.float64)
     Pb = pos.shape[0]
     cam = camera_of(cap)
     lamp_d, _ = lamp_of(cap)
@@ -78,12 +78,12 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     gains = frame_gains(cap)
     poses = cap.measured_poses()
     M = len(poses)
-    mesh_v = np.asarray(g["mesh/vertices"][...])
+    mesh_v, mesh_f = store.mesh
     platform = platform_of(cap)
     # the platform hides and shades parts of the object's base in every frame: without it those texels
     # would be fitted to the disc's own colour (a can's base 2.5× too dark) instead of being holes to fill
     occluders = [platform_triangles(platform, float(mesh_v[:, 1].min()))] if platform is not None else []
-    scene = raycast_scene(mesh_v, g["mesh/faces"][...], *occluders)
+    scene = raycast_scene(mesh_v, mesh_f, *occluders)
     cos_graze = np.cos(np.deg2rad(params.grazing_deg))
     Y = np.zeros((Pb, M, T, 3), np.float32)
     W = np.zeros((Pb, M, T), bool)
@@ -203,7 +203,7 @@ def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop,
         "samples/dirs": dirs, "samples/valid": valid, "samples/filled": np.zeros((Pb, M), bool),
         "samples/texels_seen": W.sum(2).astype(np.int16), "samples/excluded": excl.astype(np.int32),
     }
-    if "samples/texel_observations" in store.group:
+    if store.has("samples/texel_observations"):
         out["samples/texel_observations"] = (W & valid[..., None]).sum(1).reshape(Pb, S, S).astype(np.int16)
     q = {name: np.zeros(Pb, np.float64) for name in
          ("rank_no_clamp", "rank_pca_only", "rms_error", "rel_error", "phong_rms", "n_clamped",
@@ -251,7 +251,7 @@ def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop,
     if may_write is not None and not may_write():
         return {"block": block, "patches": 0, "skipped": True, "reason": "the job moved on"}
     store.write_block(start, stop, out)
-    store.group["blocks/done"][block] = True
+    store.mark_block_done(block)
     progress("blocks", 1.0, f"block {block}: patches {start}-{stop - 1}")
     return {"block": block, "patches": stop - start, "seconds": time.perf_counter() - t0,
             "peak_rss_mib": peak_rss_mib(), "worker": worker_name()}

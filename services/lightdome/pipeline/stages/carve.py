@@ -22,7 +22,7 @@ def carve(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     cap = open_capture(ctx.capture)
     store = open_out(ctx)
     cam = camera_of(cap)
-    masks = np.asarray(store.group["silhouettes/masks"][...])
+    masks = store.silhouette_masks()
     # dilate by one pixel so discretisation never carves away true surface (in place: every frame's mask is
     # held at once, N·H·W bytes, 0.6 GB for 2,016 frames of 640×480, so no second and third copy of it)
     import cv2
@@ -40,15 +40,12 @@ def carve(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     vol = np.pad(occ.astype(np.float32), 1)
     verts, faces, _, _ = marching_cubes(vol, level=0.5, spacing=(step, step, step))
     verts = verts + (g[0] - step)
-    store.write_array("hull/vertices", verts.astype(np.float32))
-    store.write_array("hull/faces", faces.astype(np.int32))
-    store.write_array("hull/occupancy", occ)
-    store.update_attrs(hull_grid={"half_mm": half, "resolution": res})
+    store.write_hull(verts.astype(np.float32), faces.astype(np.int32), occ, {"half_mm": half, "resolution": res})
     del masks  # the dilated masks are done with: the refinement below holds the raw and the refined ones
     # Parts that move with the object but are not always outside the plate (the platform's post, seen
     # against its own image in the plate) are carved away by the views where they match the plate; keep
     # only the silhouette pixels the hull covers, so later stages see the object alone.
-    raw = np.asarray(store.group["silhouettes/masks"][...])
+    raw = store.silhouette_masks()
     refined = hull_masks(occ, g, cam, cap.measured_poses(), dist)
     refined &= raw
     store.write_array("silhouettes/masks", refined, chunks=(1, cam.height, cam.width))

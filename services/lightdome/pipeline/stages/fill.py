@@ -21,22 +21,19 @@ def fill(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     done = store.blocks_done()
     if not done.all():
         raise RuntimeError(f"blocks not finished: {np.flatnonzero(~done).tolist()}")
-    g = store.group
     P = store.n_patches
-    valid = np.asarray(g["samples/valid"][...])
-    rank = np.asarray(g["pca/rank"][...])
-    coeffs = np.asarray(g["pca/coeffs"][...], np.float64)
-    basis = np.asarray(g["pca/basis"][...], np.float64).reshape(P, store.max_rank, -1)
+    valid = store.valid
+    pca = store.pca_arrays()
+    rank = pca["rank"]
+    coeffs = np.asarray(pca["coeffs"], np.float64)
+    basis = np.asarray(pca["basis"], np.float64).reshape(P, store.max_rank, -1)
     bases = [basis[p, :rank[p]] for p in range(P)]
-    nbarr = np.asarray(g["patches/neighbours"][...])
-    nbs = [x[x >= 0] for x in nbarr]
-    new, filled = btfmath.fill_from_neighbours(valid, nbs, bases, coeffs)
-    g["pca/coeffs"][...] = new.astype(np.float32)
-    g["samples/filled"][...] = filled
+    new, filled = btfmath.fill_from_neighbours(valid, store.neighbours(), bases, coeffs)
+    store.write_fill(new.astype(np.float32), filled)
     never = int((~valid & ~filled).sum())
     figures = {"filled_samples": int(filled.sum()), "unfilled_invalid_samples": never,
                "valid_fraction": float(valid.mean())}
-    if ctx.params.fill_unseen and "samples/texel_observations" in g:
+    if ctx.params.fill_unseen and store.has("samples/texel_observations"):
         figures.update(fill_unseen_texels(store, ctx.params.fill_normal_deg))
     progress("fill", 1.0, f"{int(filled.sum())} samples filled")
     return record(store, "fill", t0, figures)
@@ -55,10 +52,9 @@ def fill_unseen_texels(store: BTFStore, normal_deg: float = 30.0) -> dict:
     counts decide, not the values). Writes ``samples/texel_filled`` (P, S, S) bool and returns figures."""
     from scipy.spatial import cKDTree
 
-    g = store.group
     lay = store.patch_layout
     ok = np.asarray(lay["texel_face"]) >= 0
-    obs = np.asarray(g["samples/texel_observations"][...]) > 0
+    obs = store.texel_observations() > 0
     seen, unseen = ok & obs, ok & ~obs
     P, S = ok.shape[:2]
     figures = {"unseen_fraction": float(unseen.sum() / max(ok.sum(), 1))}
@@ -67,8 +63,8 @@ def fill_unseen_texels(store: BTFStore, normal_deg: float = 30.0) -> dict:
         return {**figures, "filled_texels": 0, "filled_patches": 0}
     pos = np.asarray(lay["texel_position"], np.float64)
     nrm = np.asarray(lay["texel_normal"], np.float64)
-    kd = np.asarray(g["phong/kd"][...], np.float32)
-    ks = np.asarray(g["phong/ks"][...], np.float32)
+    maps = store.phong_arrays("kd", "ks")
+    kd, ks = (np.asarray(maps[n], np.float32) for n in ("kd", "ks"))
     si = np.flatnonzero(seen.reshape(-1))
     ui = np.flatnonzero(unseen.reshape(-1))
     pos_f, nrm_f = pos.reshape(-1, 3), nrm.reshape(-1, 3)
@@ -82,10 +78,10 @@ def fill_unseen_texels(store: BTFStore, normal_deg: float = 30.0) -> dict:
     similar &= np.cumsum(similar, axis=1) <= FILL_NEIGHBOURS
     w = np.where(similar, 1.0 / np.maximum(dist, 1e-3) ** 2, 0.0)
     w /= w.sum(1, keepdims=True)
-    for arr, name in ((kd, "phong/kd"), (ks, "phong/ks")):
+    for arr, name in ((kd, "kd"), (ks, "ks")):
         flat = arr.reshape(-1, arr.shape[-1])
         flat[ui] = np.einsum("uk,ukc->uc", w, flat[si[nb]]).astype(np.float32)
-        g[name][...] = flat.reshape(arr.shape)
+        store.write_phong(**{name: flat.reshape(arr.shape)})
     # patches with no observed texel: patch-wide parameters of the patch that owns most of the weight at the
     # texel nearest their centre
     blind = ~seen.reshape(P, -1).any(1) & ok.reshape(P, -1).any(1)
@@ -93,14 +89,13 @@ def fill_unseen_texels(store: BTFStore, normal_deg: float = 30.0) -> dict:
         owner = si[nb] // (S * S)
         centre = np.asarray(lay["centre"], np.float64)
         row_of = {int(t): r for r, t in enumerate(ui)}
-        for name in ("phong/p", "phong/diffuse", "phong/lobe"):
-            a = np.asarray(g[name][...])
+        for name, a in store.phong_arrays("p", "diffuse", "lobe").items():
             for p in np.flatnonzero(blind):
                 cand = np.flatnonzero(ok[p].reshape(-1))
                 t = cand[np.argmin(np.linalg.norm(pos[p].reshape(-1, 3)[cand] - centre[p], axis=1))]
                 r = row_of[p * S * S + int(t)]
                 votes = np.bincount(owner[r], weights=w[r], minlength=P)
                 a[p] = a[int(np.argmax(votes))]
-            g[name][...] = a
+            store.write_phong(**{name: a})
     store.write_array("samples/texel_filled", unseen, chunks=(store.block_size, S, S))
     return {**figures, "filled_texels": int(unseen.sum()), "filled_patches": int(blind.sum())}

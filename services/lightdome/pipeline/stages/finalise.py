@@ -16,19 +16,19 @@ from .common import Progress, StageContext, _installed_by, _noop, install, open_
 
 def quality_report(store: BTFStore) -> dict:
     """The quality figures of a finished store (also ``lightdome report``)."""
-    g = store.group
     st = store.attrs.get("stages") or {}
-    rank = np.asarray(g["pca/rank"][...]).astype(float)
-    nvs = np.asarray(g["quality/n_valid_samples"][...])
+    q = store.quality_arrays()
+    rank = np.asarray(store.rank).astype(float)
+    nvs = q["n_valid_samples"]
     used = nvs > 0
-    rnc = np.asarray(g["quality/rank_no_clamp"][...]).astype(float)
-    rpo = np.asarray(g["quality/rank_pca_only"][...]).astype(float)
+    rnc = q["rank_no_clamp"].astype(float)
+    rpo = q["rank_pca_only"].astype(float)
 
     def mean(a):
         return float(a[used].mean()) if used.any() else 0.0
 
     counts = store.byte_counts()  # every byte a renderer reads against the object's captured pixels
-    excl = np.asarray(g["samples/excluded"][...]).sum(0)
+    excl = store.exclusions().sum(0)
     al = st.get("align", {})
     alignment = {k: al[k] for k in ("rotation_error_deg", "translation_error_mm", "axis_error_deg",
                                     "surface_rms_mm", "surface_rms_floor_mm", "rotation_error_raw_deg",
@@ -48,7 +48,7 @@ def quality_report(store: BTFStore) -> dict:
         for w, mib in marks.items():
             if isinstance(mib, int | float):
                 workers[w] = max(workers.get(w, 0.0), float(mib))
-    rms = np.asarray(g["quality/rms_error"][...])
+    rms = q["rms_error"]
     # the store's reconstruction of the captured samples over the object's texels, as PSNR (the samples
     # are 8-bit units at unit irradiance): an in-sample figure, weighted by each patch's valid samples
     w = nvs[used].astype(np.float64)
@@ -62,8 +62,8 @@ def quality_report(store: BTFStore) -> dict:
         "store_bytes": {k: counts[k] for k in ("appearance", "geometry", "metadata", "other", "total")},
         "rms_error": float(rms[used].mean()) if used.any() else None,
         "fit_psnr_object_db": fit_psnr,
-        "phong_rms": mean(np.asarray(g["quality/phong_rms"][...])),
-        "rel_error": mean(np.asarray(g["quality/rel_error"][...])),
+        "phong_rms": mean(q["phong_rms"]),
+        "rel_error": mean(q["rel_error"]),
         "patches_with_data": int(used.sum()), "n_patches": store.n_patches,
         "excluded_texel_samples": {k: int(v) for k, v in zip(EXCLUSION_KINDS, excl, strict=True)},
         # patches (with data) per diffuse model the fit chose

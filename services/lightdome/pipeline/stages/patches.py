@@ -36,8 +36,8 @@ def make_patches(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     params = ctx.params
     cap = open_capture(ctx.capture)
     store = open_out(ctx)
-    v = np.asarray(store.group["mesh/vertices"][...], np.float64)
-    f = np.asarray(store.group["mesh/faces"][...])
+    v, f = store.mesh
+    v = np.asarray(v, np.float64)
     S = params.patch_size
     n_req = params.n_patches
     fp = patchmath.cluster_faces(v, f, n_req, seed=params.seed)
@@ -63,19 +63,12 @@ def make_patches(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     M = cap.n_frames
     K = min(params.max_rank, M)
     store.init_arrays(n_patches=P, patch_size=S, n_samples=M, block_size=B, max_rank=K)
-    g = store.group
-    # valid samples that observed each texel (written by the blocks; 0: never seen, the fill stage's input)
-    g.create_array("samples/texel_observations", shape=(P, S, S), chunks=(B, S, S), dtype="int16",
-                   fill_value=0, overwrite=True)
-    g["patches/texel_face"][...] = face_ids.reshape(P, S, S)
-    g["patches/texel_bary"][...] = bary.reshape(P, S, S, 3).astype(np.float32)
-    g["patches/texel_position"][...] = pos.reshape(P, S, S, 3).astype(np.float32)
-    g["patches/texel_normal"][...] = tn.reshape(P, S, S, 3).astype(np.float32)
-    g["patches/texel_inside"][...] = inside.reshape(P, S, S)
-    g["patches/frame"][...] = lay["frame"].astype(np.float32)
-    g["patches/uv_origin"][...] = lay["uv_origin"].astype(np.float32)
-    g["patches/uv_axes"][...] = lay["uv_axes"].astype(np.float32)
-    g["patches/centre"][...] = lay["centre"].astype(np.float32)
+    store.init_texel_observations()
+    store.write_patch_layout(
+        texel_face=face_ids.reshape(P, S, S), texel_bary=bary.reshape(P, S, S, 3).astype(np.float32),
+        texel_position=pos.reshape(P, S, S, 3).astype(np.float32),
+        texel_normal=tn.reshape(P, S, S, 3).astype(np.float32), texel_inside=inside.reshape(P, S, S),
+        **{n: lay[n].astype(np.float32) for n in ("frame", "uv_origin", "uv_axes", "centre")})
     store.write_array("mesh/face_patch", fp.astype(np.int32))
     nb = patchmath.patch_neighbours(fp, f)
     width = max((len(x) for x in nb), default=0) or 1
