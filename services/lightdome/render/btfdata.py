@@ -199,10 +199,9 @@ def captured_directions(data: BTFData) -> tuple[np.ndarray, np.ndarray]:
     from lightdome.core.conventions import direction_from_local, normalize
 
     try:
-        g = BTFStore.open(data.url).group
-        if "samples/camera_position" in g and "samples/lamp_position" in g:
-            cam = np.asarray(g["samples/camera_position"][...], np.float64).reshape(-1, 3)
-            lamp = np.asarray(g["samples/lamp_position"][...], np.float64).reshape(-1, 3)
+        positions = BTFStore.open(data.url).sample_positions()
+        if positions is not None:
+            cam, lamp = (np.asarray(a, np.float64).reshape(-1, 3) for a in positions)
             return normalize(cam), normalize(lamp)
     except (FileNotFoundError, KeyError, ValueError, NotABTFStore):
         pass
@@ -316,11 +315,10 @@ def load_btf(url: str | Path, name: str | None = None) -> BTFData:
     appearance, float64 geometry)."""
     store = BTFStore.open(str(url))
     a = store.attrs
-    g = store.group
     V, F = store.mesh
     vertices = np.asarray(V, np.float64)
     faces = np.asarray(F, np.int64)
-    layout = store.patch_layout if "patches/texel_inside" in g else {
+    layout = store.patch_layout if store.has("patches/texel_inside") else {
         n: store._a(f"patches/{n}") for n in ("texel_face", "texel_bary", "texel_position",
                                               "texel_normal", "frame")}
     texel_face = np.asarray(layout["texel_face"], np.int64)
@@ -341,7 +339,7 @@ def load_btf(url: str | Path, name: str | None = None) -> BTFData:
     tf = texel_face.reshape(P, -1)[np.arange(P), near]
     tb = texel_bary.reshape(P, -1, 3)[np.arange(P), near]
     tf = np.where(tf >= 0, tf, 0)
-    if "mesh/face_patch" in g:
+    if store.has("mesh/face_patch"):
         face_patch = np.asarray(store._a("mesh/face_patch"), np.int64)
     else:
         face_patch = _face_patch_from_texels(texel_face, texel_ok, len(faces), centre, vertices, faces)
@@ -428,7 +426,7 @@ class StoreCache:
             store = BTFStore.open(str(path))
             attrs = store.attrs
             if attrs.get("status") in (None, "success"):
-                missing = [n for n in REQUIRED_ARRAYS if n not in store.group]
+                missing = [n for n in REQUIRED_ARRAYS if not store.has(n)]
                 if missing:
                     raise DamagedStore(f"{path.name}: array {missing[0]!r} is missing"
                                        + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""),

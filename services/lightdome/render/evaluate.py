@@ -150,7 +150,7 @@ class Coverage:
     def of(cls, data) -> Coverage:
         from lightdome.stores.btf import BTFStore
 
-        poses = np.asarray(BTFStore.open(data.url).group["poses/measured"][...], np.float64)
+        poses = np.asarray(BTFStore.open(data.url).measured_poses(), np.float64)
         views, lamps = data.captured_directions()
         return cls(views, lamps, (float(poses[:, 1].min()), float(poses[:, 1].max())),
                    (float(poses[:, 3].min()), float(poses[:, 3].max())))
