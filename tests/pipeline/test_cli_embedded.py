@@ -50,3 +50,20 @@ def test_process_eager_and_embedded_broker_agree(synth_capture, tmp_path, artifa
     b = zarr.open_group(str(tmp_path / "queued.zarr"), mode="r")
     for name in ("phong/kd", "pca/coeffs", "samples/dirs", "mesh/vertices"):
         np.testing.assert_array_equal(np.asarray(a[name][...]), np.asarray(b[name][...]), err_msg=name)
+
+
+def test_a_job_no_worker_takes_says_how_to_start_one(synth_capture, tmp_path):
+    """With no broker configured the job goes to the embedded SQLite broker; with no worker there it would
+    wait silently until --timeout: after NO_WORKER_HINT_S it says where it waits and what to start."""
+    from lightdome.pipeline.cli import NO_WORKER_HINT_S
+
+    env = {k: v for k, v in os.environ.items() if k not in ("LIGHTDOME_REDIS_URL", "LIGHTDOME_BROKER_URL")}
+    env.update(LIGHTDOME_DATA_DIR=str(tmp_path / "data"), LIGHTDOME_PREFIX="lonely", COLUMNS="200")
+    r = subprocess.run([_exe(), "process", synth_capture["capture"], "--scan", synth_capture["scan"],
+                        "--params", json.dumps(SMALL), "--out", str(tmp_path / "o.zarr"),
+                        "--timeout", str(NO_WORKER_HINT_S + 3)], env=env, capture_output=True, text=True,
+                       timeout=120, cwd=REPO)
+    assert r.returncode == 3, r.stdout + r.stderr  # timed out following the job
+    text = " ".join((r.stdout + r.stderr).split())
+    assert "still queued" in text and "embedded SQLite broker" in text, text
+    assert "lightdome worker --prefix lonely" in text and "--eager" in text, text

@@ -26,6 +26,25 @@ def use_s3_endpoint(url: str) -> None:
     fsspec.config.conf.setdefault("s3", {})["endpoint_url"] = url
 
 
+NO_WORKER_HINT_S = 20.0  # a job still queued this long gets one hint on how to start a worker
+
+
+def no_worker_hint(job_id: str, settings, redis_given: bool) -> str:
+    """What to do when no worker takes the job: the broker it waits on and the worker command for it."""
+    if settings.redis_url is None:
+        where = f"the embedded SQLite broker in {settings.data_dir} (no --redis and no LIGHTDOME_REDIS_URL)"
+        worker = f"lightdome worker --prefix {settings.prefix} --data-dir {settings.data_dir}"
+    else:
+        from urllib.parse import urlsplit
+
+        u = urlsplit(settings.redis_url)
+        shown = u._replace(netloc=u.hostname + (f":{u.port}" if u.port else "")).geturl() if u.hostname else "Redis"
+        where = f"Redis at {shown}" + ("" if redis_given else " (LIGHTDOME_REDIS_URL)")
+        worker = f"lightdome worker --redis URL --prefix {settings.prefix}"
+    return (f"job {job_id} is still queued after {NO_WORKER_HINT_S:.0f} s on {where}: is a worker running on "
+            f"that broker and queue ({settings.queue})? Start one with `{worker}`, or run with --eager.")
+
+
 def _settings(redis: str | None, broker: str | None, prefix: str | None, data_dir: str | None = None,
               visibility_timeout: float | None = None):
     from lightdome.pipeline.settings import PipelineSettings
@@ -167,6 +186,7 @@ def register(app: typer.Typer) -> None:
         job_id = submit(capp, board, spec)
         typer.echo(f"job {job_id} on queue {s.queue}")
         deadline = time.monotonic() + timeout
+        hint_at = time.monotonic() + NO_WORKER_HINT_S
         with Progress(*cols) as bar:
             t = bar.add_task("queued", total=100)
             while True:
@@ -174,6 +194,9 @@ def register(app: typer.Typer) -> None:
                 bar.update(t, description=f"{rec['state']}: {rec['stage'] or ''}", completed=rec["percent"])
                 if rec["state"] in TERMINAL:
                     break
+                if rec["state"] == "queued" and hint_at and time.monotonic() > hint_at:
+                    hint_at = None  # once: a busy queue may simply be slow
+                    bar.console.print(no_worker_hint(job_id, s, redis is not None), style="yellow")
                 if time.monotonic() > deadline:
                     typer.echo("timed out following the job (it goes on)", err=True)
                     raise typer.Exit(3)
