@@ -20,6 +20,10 @@ def test_pack_a_pipeline_store(inline_store, tmp_path):
     assert sorted(storage["derived"]) == sorted(DERIVED), storage["derive_errors"]
     ref, st = BTFStore.open(inline_store), BTFStore.open(path)
     for name in DERIVED:
+        if name == "mesh/vertex_normals":  # written by pack (derived from the vertices), not the pipeline
+            assert st.group[name].shape == ref.group["mesh/vertices"].shape
+            assert not st.group["mesh/vertex_normals"].nchunks_initialized  # no bytes: derived on reading
+            continue
         assert st.group[name].shape == ref.group[name].shape
     rank = np.asarray(ref.group["pca/rank"][...])
     valid = np.asarray(ref.group["samples/valid"][...])

@@ -61,7 +61,9 @@ SCALE_SUFFIX, OFFSET_SUFFIX = "_scale", "_offset"
 # axes a quantisation scale is computed over (the scale is shared along them), None: a plain cast).
 # "q8": 8-bit with a scale per patch and eigen-texture (basis), per patch and rank (coefficients), per
 # patch and channel (kd, ks, mean); "q16": the same with 16 bits; "float16": a cast. Geometry is float16 in
-# every profile but "float32"; mesh vertices and sample directions stay float32 (they are small).
+# every profile but "float32"; mesh vertices and sample directions stay float32: quantised vertices (13 bits,
+# 15 µm steps) moved the closest face of texels near ridges by 0.3 mm, so the texel faces and barycentrics
+# could no longer be derived and cost more than the vertices saved.
 _GEOMETRY16 = {n: ("float16", None) for n in ("patches/texel_bary", "patches/texel_position",
                                                "patches/texel_normal")}
 STORAGE_PROFILES: dict[str, dict[str, tuple]] = {
@@ -90,11 +92,25 @@ for _b in (5, 4, 3):
 ZSTD_LEVEL = 9  # the Blosc/zstd level of packed arrays (byte shuffle)
 
 
-def packed_codec(level: int = ZSTD_LEVEL):
-    """Blosc (a core zarr v3 codec) with zstd and byte shuffle, as :meth:`BTFStore.pack` writes arrays."""
+def packed_codec(level: int = ZSTD_LEVEL, shuffle: str = "shuffle"):
+    """Blosc (a core zarr v3 codec) with zstd and byte shuffle (or ``"bitshuffle"``), as :meth:`BTFStore.pack`
+    writes arrays."""
     from zarr.codecs import BloscCodec
 
-    return BloscCodec(cname="zstd", clevel=level, shuffle="shuffle")
+    return BloscCodec(cname="zstd", clevel=level, shuffle=shuffle)
+
+
+def best_shuffle(values: np.ndarray, level: int = ZSTD_LEVEL) -> str:
+    """``"bitshuffle"`` where it packs ``values`` smaller than the byte shuffle (multi-byte integers whose
+    high bits change slowly, such as triangle indices), else ``"shuffle"``."""
+    a = np.ascontiguousarray(values)
+    if a.dtype.kind not in "iu" or a.dtype.itemsize < 2 or a.size == 0:
+        return "shuffle"
+    from numcodecs import Blosc
+
+    size = {name: len(Blosc(cname="zstd", clevel=level, shuffle=mode).encode(a))
+            for name, mode in (("shuffle", Blosc.SHUFFLE), ("bitshuffle", Blosc.BITSHUFFLE))}
+    return min(size, key=size.get)
 
 
 def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int | None = None

@@ -20,6 +20,9 @@ DERIVED = {
                               "is -1)",
     "patches/texel_normal": "unit(sum_k texel_bary[k] * mesh/vertex_normals[mesh/faces[texel_face]][k]) (the "
                             "patch normal where the face is -1)",
+    "mesh/vertex_normals": "lightdome.core.patches.smoothed_vertex_normals(mesh/vertices, mesh/faces, r): the "
+                           "area-weighted face normals averaged over the radius r mm (the array's attribute "
+                           "smoothing_mm) around each vertex",
     "samples/dirs": "local angles in patches/frame of the unit vectors from patches/centre to "
                     "samples/lamp_position[m] (θl, φl) and samples/camera_position[m] (θv, φv)",
 }
@@ -68,6 +71,12 @@ def closest_barycentric(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
 def derive(store, name: str) -> np.ndarray:
     """The :data:`DERIVED` array ``name`` of ``store`` (a :class:`~lightdome.stores.btf.BTFStore`) computed
     from the arrays it derives from, read through ``store._a`` (float32; ``patches/texel_face`` int32)."""
+    if name == "mesh/vertex_normals":
+        from lightdome.core.patches import smoothed_vertex_normals
+
+        radius = float(store.group[name].attrs["smoothing_mm"])
+        return smoothed_vertex_normals(np.asarray(store._a("mesh/vertices"), np.float64),
+                                       np.asarray(store._a("mesh/faces")), radius).astype(np.float32)
     if name == "samples/dirs":
         from lightdome.core.conventions import local_angles
 

@@ -20,6 +20,7 @@ from lightdome.stores.btf import (
     STORAGE_PROFILES,
     ZSTD_LEVEL,
     BTFStore,
+    best_shuffle,
     closest_barycentric,
     grid_points,
     packed_codec,
@@ -71,7 +72,7 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
         old = g[n]
         chunks, fill = tuple(old.chunks), old.fill_value
         g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=fill,
-                       compressors=packed_codec(level), overwrite=True)
+                       compressors=packed_codec(level, best_shuffle(q, level)), overwrite=True)
         g[n][...] = q
         sname = n + SCALE_SUFFIX
         if sc is not None:
@@ -115,13 +116,12 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
     if radius is None:
         radius = (store.provenance.get("parameters") or {}).get("normal_smoothing_mm")
     if "patches/texel_normal" in have and radius is not None:
-        from lightdome.core.patches import smoothed_vertex_normals
-
-        vn = smoothed_vertex_normals(np.asarray(store._a("mesh/vertices"), np.float64),
-                                     np.asarray(store._a("mesh/faces")), float(radius))
-        g.create_array("mesh/vertex_normals", shape=vn.shape, chunks=vn.shape, dtype="float16",
+        # derived on reading from the vertices as stored (no chunks): 30 ms for 13,000 vertices
+        shape = (len(store._a("mesh/vertices")), 3)
+        g.create_array("mesh/vertex_normals", shape=shape, chunks=shape, dtype="float32", fill_value=0,
                        compressors=packed_codec(level), overwrite=True)
-        g["mesh/vertex_normals"][...] = vn.astype(np.float16)
+        g["mesh/vertex_normals"].attrs.update(derived=DERIVED["mesh/vertex_normals"], smoothing_mm=float(radius))
+        store.__dict__.pop("_derived_cache", None)
     face0 = np.asarray(g["patches/texel_face"][...]) if "patches/texel_face" in g else None
     ok = face0 >= 0 if face0 is not None else None
 
@@ -162,7 +162,7 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
              "patches/texel_bary": ("patches/uv_origin", "patches/uv_axes", "patches/texel_face"),
              "patches/texel_position": ("patches/texel_face", "mesh/vertices", "mesh/faces"),
              "patches/texel_normal": ("patches/texel_face", "mesh/vertex_normals")}
-    dropped, errors = [], {}
+    dropped, errors = (["mesh/vertex_normals"] if "mesh/vertex_normals" in g else []), {}
     store.__dict__.pop("_derived_cache", None)
     for name in ("samples/dirs", "patches/texel_face", "patches/texel_bary", "patches/texel_position",
                  "patches/texel_normal"):
@@ -187,6 +187,9 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
                        compressors=packed_codec(level), overwrite=True)  # no chunks: all derived
         g[name].attrs["derived"] = DERIVED[name]
         dropped.append(name)
+    if "mesh/vertex_normals" in dropped and "patches/texel_normal" not in dropped:
+        del g["mesh/vertex_normals"]  # nothing derives from it: the texel normals are stored
+        dropped.remove("mesh/vertex_normals")
     store.__dict__.pop("_derived_cache", None)
     return dropped, errors
 
