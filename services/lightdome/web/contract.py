@@ -1,8 +1,8 @@
 """Boundary contracts of this package, for ``lightdome schemas``: name -> "module:attribute"."""
 
 MODELS: dict[str, str] = {
-    "TruthRequest": "lightdome.web.gateway:TruthRequest",
-    "ProcessRequest": "lightdome.web.gateway:ProcessRequest",
+    "TruthRequest": "lightdome.web.truth:TruthRequest",
+    "ProcessRequest": "lightdome.web.process:ProcessRequest",
     "GatewayHealth": "lightdome.web.gateway:GatewayHealth",
     "GatewayConfig": "lightdome.web.gateway:GatewayConfig",
 }
