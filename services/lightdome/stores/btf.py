@@ -7,6 +7,11 @@ touch the same chunk and re-running a task rewrites the same chunks with the sam
 
 Readers (the render service, or anybody with plain zarr-python) use :meth:`BTFStore.open` and the
 properties below; :meth:`BTFStore.reconstruct` is the documented formula.
+
+Kept apart: the renderer's arrays, storage profiles and quantisers (:mod:`lightdome.stores.storage`) and
+the derived arrays (:mod:`lightdome.stores.derived`), whose names this module re-exports; the byte
+accounting (:mod:`lightdome.stores.bytes`) and packing (:mod:`lightdome.stores.packing`), which
+:meth:`BTFStore.byte_counts` and :meth:`BTFStore.pack` delegate to.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from lightdome.core import reflectance
 from lightdome.core.btf import reconstruct as _reconstruct
 from lightdome.core.conventions import normalize
 from lightdome.core.reflectance import half_vector_terms, texel_phong_factors
+from lightdome.stores import bytes as _bytes
 from lightdome.stores import damage
 from lightdome.stores.capture import software_versions
 from lightdome.stores.damage import DamagedStore  # noqa: F401 (re-exported)
@@ -30,6 +36,17 @@ from lightdome.stores.derived import (  # noqa: F401 (re-exported: packing, test
     closest_barycentric,
     derive,
     grid_points,
+)
+from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, tests, bench)
+    APPEARANCE_ARRAYS,
+    GEOMETRY_ARRAYS,
+    OFFSET_SUFFIX,
+    SCALE_SUFFIX,
+    STORAGE_PROFILES,
+    ZSTD_LEVEL,
+    packed_codec,
+    quantise,
+    quantise_affine,
 )
 
 BTF_VERSION = 1
@@ -45,90 +62,6 @@ QUALITY_ARRAYS = {
     "phong_rms": "float32", "n_clamped": "int32", "n_valid_samples": "int32",
 }
 EXCLUSION_KINDS = ("outside", "occluded", "backfacing", "grazing", "shadowed", "saturated")
-
-
-# what a renderer reads of a finished store (lightdome.render.btfdata), by kind, for :meth:`BTFStore.byte_counts`;
-# a quantised array's ``<name>_scale`` companion counts with it
-APPEARANCE_ARRAYS = ("phong/kd", "phong/ks", "phong/p", "phong/diffuse", "phong/lobe", "pca/mean", "pca/basis",
-                     "pca/rank", "pca/coeffs", "samples/dirs", "samples/valid")
-GEOMETRY_ARRAYS = ("mesh/vertices", "mesh/faces", "mesh/face_patch", "mesh/vertex_normals", "patches/texel_face",
-                   "patches/texel_bary", "patches/uv_origin", "patches/uv_axes",
-                   "patches/texel_position", "patches/texel_normal", "patches/texel_inside", "patches/frame",
-                   "patches/centre", "samples/camera_position", "samples/lamp_position")
-SCALE_SUFFIX, OFFSET_SUFFIX = "_scale", "_offset"
-
-# storage of the arrays a renderer reads (:meth:`BTFStore.pack`, docs/stores.md "Storage"): array → (dtype,
-# axes a quantisation scale is computed over (the scale is shared along them), None: a plain cast).
-# "q8": 8-bit with a scale per patch and eigen-texture (basis), per patch and rank (coefficients), per
-# patch and channel (kd, ks, mean); "q16": the same with 16 bits; "float16": a cast. Geometry is float16 in
-# every profile but "float32"; mesh vertices and sample directions stay float32 (they are small).
-_GEOMETRY16 = {n: ("float16", None) for n in ("patches/texel_bary", "patches/texel_position",
-                                               "patches/texel_normal")}
-STORAGE_PROFILES: dict[str, dict[str, tuple]] = {
-    "float32": {n: ("float32", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis", "pca/coeffs")},
-    "float16": {**{n: ("float16", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis",
-                                                   "pca/coeffs")}, **_GEOMETRY16},
-    "q16": {"phong/kd": ("int16", (1, 2)), "phong/ks": ("int16", (1, 2)), "pca/mean": ("int16", (1, 2)),
-            "pca/basis": ("int16", (2, 3, 4)), "pca/coeffs": ("int16", (1,)), **_GEOMETRY16},
-    "q8": {"phong/kd": ("int8", (1, 2)), "phong/ks": ("int8", (1, 2)), "pca/mean": ("int8", (1, 2)),
-           "pca/basis": ("int8", (2, 3, 4)), "pca/coeffs": ("int8", (1,)), **_GEOMETRY16},
-}
-# fewer levels in the same int8 (zstd packs the lower entropy): kd, ks, mean and eigen-textures with 2^(b-1)-1
-# levels each side of zero, coefficients 8-bit
-for _b in (6, 5, 4, 3):
-    STORAGE_PROFILES[f"q{_b}"] = {**STORAGE_PROFILES["q8"], **{
-        n: ("int8", axes, _b) for n, axes in (("phong/kd", (1, 2)), ("phong/ks", (1, 2)), ("pca/mean", (1, 2)),
-                                              ("pca/basis", (2, 3, 4)))}}
-# "q43": kd with 4 bits (q4), ks, mean and eigen-textures with 3 (q3)
-STORAGE_PROFILES["q43"] = {**STORAGE_PROFILES["q3"], "phong/kd": STORAGE_PROFILES["q4"]["phong/kd"]}
-# "a<b>": kd and ks with 2^b levels between each patch and channel's minimum and maximum (uint8 with an
-# ``_offset`` companion: value = a × a_scale + a_offset), eigen-textures and mean as q<b+1>, coefficients 8-bit
-for _b in (5, 4, 3):
-    STORAGE_PROFILES[f"a{_b}"] = {**STORAGE_PROFILES[f"q{_b + 1}" if _b + 1 in (6, 5, 4) else "q4"],
-                                  "phong/kd": ("uint8", (1, 2), _b, "affine"),
-                                  "phong/ks": ("uint8", (1, 2), _b, "affine")}
-ZSTD_LEVEL = 9  # the Blosc/zstd level of packed arrays (byte shuffle)
-
-
-def packed_codec(level: int = ZSTD_LEVEL):
-    """Blosc (a core zarr v3 codec) with zstd and byte shuffle, as :meth:`BTFStore.pack` writes arrays."""
-    from zarr.codecs import BloscCodec
-
-    return BloscCodec(cname="zstd", clevel=level, shuffle="shuffle")
-
-
-def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int | None = None
-             ) -> tuple[np.ndarray, np.ndarray]:
-    """(q, scale): signed integers of ``dtype`` with ``x ≈ q * scale`` (round to nearest), one scale (float32,
-    size 1 on ``axes``) per slice over ``axes``: max |x| / (2^(bits-1) - 1), 1 where a slice is all zero;
-    ``bits`` defaults to the dtype's."""
-    top = np.iinfo(dtype).max if bits is None else 2 ** (bits - 1) - 1
-    x = np.asarray(x, np.float64)
-    peak = np.max(np.abs(x), axis=axes, keepdims=True) if x.size else np.ones([1] * x.ndim)
-    scale = _scale_dtype(np.where(peak > 0, peak / top, 1.0))
-    q = np.clip(np.rint(x / scale.astype(np.float64)), -top, top).astype(dtype)
-    return q, scale
-
-
-def _scale_dtype(scale: np.ndarray) -> np.ndarray:
-    """Scales as float16 (rounded up, so no value overflows) where float16 holds them to 1e-3, else float32."""
-    s16 = np.nextafter(scale.astype(np.float16), np.float16(np.inf))
-    if np.all(np.isfinite(s16)) and np.all(np.abs(s16.astype(np.float64) / scale - 1) < 2e-3):
-        return s16
-    return scale.astype(np.float32)
-
-
-def quantise_affine(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(q, scale, offset): unsigned integers in [0, 2^bits - 1] with ``x ≈ q * scale + offset``, offset = the
-    minimum and scale = (max - min) / (2^bits - 1) of each slice over ``axes`` (1 where it is constant)."""
-    top = 2 ** bits - 1
-    x = np.asarray(x, np.float64)
-    lo = np.min(x, axis=axes, keepdims=True)
-    hi = np.max(x, axis=axes, keepdims=True)
-    scale = _scale_dtype(np.where(hi > lo, (hi - lo) / top, 1.0))
-    q = np.clip(np.rint((x - lo) / scale.astype(np.float64)), 0, top).astype(dtype)
-    return q, scale, lo.astype(np.float32)
 
 
 class NotABTFStore(ValueError):
@@ -477,69 +410,20 @@ class BTFStore:
 
     # ---- bytes: what a renderer needs against what was captured ------------------------------------------
     def _listing(self) -> dict[str, int]:
-        """key → bytes of every object of the store as stored (chunks after the codecs, zarr.json files),
-        through fsspec for a URL (s3://…, with the usual fsspec configuration) and for a local path."""
-        if self.url:
-            import fsspec
-
-            fs, root = fsspec.core.url_to_fs(self.url)
-            root = root.rstrip("/")
-            found = fs.find(root, detail=True)
-            return {k[len(root):].lstrip("/"): int(v.get("size") or 0) for k, v in found.items()
-                    if v.get("type", "file") == "file"}
-        from zarr.core.sync import sync
-
-        store = self.group.store
-
-        async def sizes():
-            return {k: await store.getsize(k) async for k in store.list()}
-
-        return sync(sizes())
+        """key → bytes of every object of the store as stored: :func:`lightdome.stores.bytes.listing`."""
+        return _bytes.listing(self.group, self.url)
 
     def object_pixels(self) -> tuple[int, int, str]:
-        """(object pixels summed over the frames, frames, source): the pixels of the capture's images that
-        show the object, from the pipeline's silhouette masks (``silhouettes/masks``, one per captured frame),
-        read frame by frame. Without masks: the observed texels (``samples/texels_seen``) summed over
-        samples, a stand-in (texels are finer than pixels, so it overstates the pixels)."""
-        g = self.group
-        if "silhouettes/masks" in g:
-            arr = g["silhouettes/masks"]
-            n = sum(int(np.count_nonzero(arr[i])) for i in range(arr.shape[0]))
-            return n, int(arr.shape[0]), "silhouettes/masks"
-        seen = np.asarray(g["samples/texels_seen"][...]).astype(np.int64)
-        return int(seen.sum()), int(seen.shape[1]), "samples/texels_seen"
+        """(object pixels summed over the frames, frames, source): the object's pixels in the capture's
+        images, from ``silhouettes/masks`` (else ``samples/texels_seen``):
+        :func:`lightdome.stores.bytes.object_pixels`."""
+        return _bytes.object_pixels(self.group)
 
     def byte_counts(self) -> dict:
-        """Honest bytes of the store (docs/stores.md, "Bytes"): every byte a renderer reads to render the
-        object, as stored (compressed chunks and metadata, listed through fsspec), split into
-        ``appearance`` (:data:`APPEARANCE_ARRAYS`), ``geometry`` (:data:`GEOMETRY_ARRAYS`) and ``metadata``
-        (the root ``zarr.json`` with its consolidated metadata and the ``zarr.json`` of those arrays and
-        their groups), their sum ``renderer``; ``other`` = everything else (intermediate results, quality
-        figures), ``total`` = the whole store; ``arrays`` = chunk bytes per array. Against the raw captured
-        pixels of the object: ``raw_object_bytes`` = object pixels over all frames × 3 (8-bit RGB,
-        :meth:`object_pixels`) and ``compression_ratio`` = raw_object_bytes / renderer."""
-        sizes = self._listing()
-        kind_of = {n: "appearance" for n in APPEARANCE_ARRAYS} | {n: "geometry" for n in GEOMETRY_ARRAYS}
-        for n, k in list(kind_of.items()):
-            kind_of[n + SCALE_SUFFIX] = kind_of[n + OFFSET_SUFFIX] = k
-        groups = {n.rsplit("/", 1)[0] for n in kind_of}
-        out = {"appearance": 0, "geometry": 0, "metadata": 0, "other": 0}
-        arrays: dict[str, int] = {}
-        for key, size in sizes.items():
-            if key == "zarr.json" or key.endswith("/zarr.json"):
-                node = key[: -len("zarr.json")].rstrip("/")
-                out["metadata" if node == "" or node in kind_of or node in groups else "other"] += size
-                continue
-            name = key.split("/c/", 1)[0] if "/c/" in key else key.rsplit("/", 1)[0]
-            arrays[name] = arrays.get(name, 0) + size
-            out[kind_of.get(name, "other")] += size
-        renderer = out["appearance"] + out["geometry"] + out["metadata"]
-        pixels, frames, source = self.object_pixels()
-        raw = pixels * 3
-        return {**out, "renderer": renderer, "total": renderer + out["other"],
-                "arrays": dict(sorted(arrays.items(), key=lambda kv: -kv[1])),
-                "object_pixels": pixels, "frames": frames, "pixels_source": source,
-                "raw_object_bytes": raw, "compression_ratio": raw / renderer if renderer else None}
+        """Honest bytes of the store (docs/stores.md, "Bytes"): what a renderer reads (``appearance``,
+        ``geometry``, ``metadata``, their sum ``renderer``), ``other``, ``total``, bytes per array, and the
+        raw captured pixels of the object against them: :func:`lightdome.stores.bytes.byte_counts`."""
+        return _bytes.byte_counts(self._listing(), self.object_pixels())
 
     # ---- packing: quantised, compressed storage of what a renderer reads (lightdome.stores.packing) -----
     def pack(self, profile: str = "q43", level: int = ZSTD_LEVEL, *, derive: bool = True,

@@ -1,0 +1,95 @@
+"""How a packed BTF store keeps the arrays a renderer reads (docs/stores.md, "Storage").
+
+The arrays a renderer reads, by kind (:data:`APPEARANCE_ARRAYS`, :data:`GEOMETRY_ARRAYS`; also what
+:func:`lightdome.stores.bytes.byte_counts` counts as the renderer's), the storage profiles
+(:data:`STORAGE_PROFILES`: dtype and quantisation of each array), the quantisers (:func:`quantise`,
+:func:`quantise_affine`) and the Blosc/zstd codec (:func:`packed_codec`) that
+:func:`lightdome.stores.packing.pack` writes with. ``lightdome.stores.btf`` re-exports every name.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# what a renderer reads of a finished store (lightdome.render.btfdata), by kind, for ``BTFStore.byte_counts``;
+# a quantised array's ``<name>_scale`` companion counts with it
+APPEARANCE_ARRAYS = ("phong/kd", "phong/ks", "phong/p", "phong/diffuse", "phong/lobe", "pca/mean", "pca/basis",
+                     "pca/rank", "pca/coeffs", "samples/dirs", "samples/valid")
+GEOMETRY_ARRAYS = ("mesh/vertices", "mesh/faces", "mesh/face_patch", "mesh/vertex_normals", "patches/texel_face",
+                   "patches/texel_bary", "patches/uv_origin", "patches/uv_axes",
+                   "patches/texel_position", "patches/texel_normal", "patches/texel_inside", "patches/frame",
+                   "patches/centre", "samples/camera_position", "samples/lamp_position")
+SCALE_SUFFIX, OFFSET_SUFFIX = "_scale", "_offset"
+
+# storage of the arrays a renderer reads (``BTFStore.pack``, docs/stores.md "Storage"): array → (dtype,
+# axes a quantisation scale is computed over (the scale is shared along them), None: a plain cast).
+# "q8": 8-bit with a scale per patch and eigen-texture (basis), per patch and rank (coefficients), per
+# patch and channel (kd, ks, mean); "q16": the same with 16 bits; "float16": a cast. Geometry is float16 in
+# every profile but "float32"; mesh vertices and sample directions stay float32 (they are small).
+_GEOMETRY16 = {n: ("float16", None) for n in ("patches/texel_bary", "patches/texel_position",
+                                               "patches/texel_normal")}
+STORAGE_PROFILES: dict[str, dict[str, tuple]] = {
+    "float32": {n: ("float32", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis", "pca/coeffs")},
+    "float16": {**{n: ("float16", None) for n in ("phong/kd", "phong/ks", "pca/mean", "pca/basis",
+                                                   "pca/coeffs")}, **_GEOMETRY16},
+    "q16": {"phong/kd": ("int16", (1, 2)), "phong/ks": ("int16", (1, 2)), "pca/mean": ("int16", (1, 2)),
+            "pca/basis": ("int16", (2, 3, 4)), "pca/coeffs": ("int16", (1,)), **_GEOMETRY16},
+    "q8": {"phong/kd": ("int8", (1, 2)), "phong/ks": ("int8", (1, 2)), "pca/mean": ("int8", (1, 2)),
+           "pca/basis": ("int8", (2, 3, 4)), "pca/coeffs": ("int8", (1,)), **_GEOMETRY16},
+}
+# fewer levels in the same int8 (zstd packs the lower entropy): kd, ks, mean and eigen-textures with 2^(b-1)-1
+# levels each side of zero, coefficients 8-bit
+for _b in (6, 5, 4, 3):
+    STORAGE_PROFILES[f"q{_b}"] = {**STORAGE_PROFILES["q8"], **{
+        n: ("int8", axes, _b) for n, axes in (("phong/kd", (1, 2)), ("phong/ks", (1, 2)), ("pca/mean", (1, 2)),
+                                              ("pca/basis", (2, 3, 4)))}}
+# "q43": kd with 4 bits (q4), ks, mean and eigen-textures with 3 (q3)
+STORAGE_PROFILES["q43"] = {**STORAGE_PROFILES["q3"], "phong/kd": STORAGE_PROFILES["q4"]["phong/kd"]}
+# "a<b>": kd and ks with 2^b levels between each patch and channel's minimum and maximum (uint8 with an
+# ``_offset`` companion: value = a × a_scale + a_offset), eigen-textures and mean as q<b+1>, coefficients 8-bit
+for _b in (5, 4, 3):
+    STORAGE_PROFILES[f"a{_b}"] = {**STORAGE_PROFILES[f"q{_b + 1}" if _b + 1 in (6, 5, 4) else "q4"],
+                                  "phong/kd": ("uint8", (1, 2), _b, "affine"),
+                                  "phong/ks": ("uint8", (1, 2), _b, "affine")}
+ZSTD_LEVEL = 9  # the Blosc/zstd level of packed arrays (byte shuffle)
+
+
+def packed_codec(level: int = ZSTD_LEVEL):
+    """Blosc (a core zarr v3 codec) with zstd and byte shuffle, as ``BTFStore.pack`` writes arrays."""
+    from zarr.codecs import BloscCodec
+
+    return BloscCodec(cname="zstd", clevel=level, shuffle="shuffle")
+
+
+def quantise(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """(q, scale): signed integers of ``dtype`` with ``x ≈ q * scale`` (round to nearest), one scale (float32,
+    size 1 on ``axes``) per slice over ``axes``: max |x| / (2^(bits-1) - 1), 1 where a slice is all zero;
+    ``bits`` defaults to the dtype's."""
+    top = np.iinfo(dtype).max if bits is None else 2 ** (bits - 1) - 1
+    x = np.asarray(x, np.float64)
+    peak = np.max(np.abs(x), axis=axes, keepdims=True) if x.size else np.ones([1] * x.ndim)
+    scale = _scale_dtype(np.where(peak > 0, peak / top, 1.0))
+    q = np.clip(np.rint(x / scale.astype(np.float64)), -top, top).astype(dtype)
+    return q, scale
+
+
+def _scale_dtype(scale: np.ndarray) -> np.ndarray:
+    """Scales as float16 (rounded up, so no value overflows) where float16 holds them to 1e-3, else float32."""
+    s16 = np.nextafter(scale.astype(np.float16), np.float16(np.inf))
+    if np.all(np.isfinite(s16)) and np.all(np.abs(s16.astype(np.float64) / scale - 1) < 2e-3):
+        return s16
+    return scale.astype(np.float32)
+
+
+def quantise_affine(x: np.ndarray, dtype: str, axes: tuple[int, ...], bits: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q, scale, offset): unsigned integers in [0, 2^bits - 1] with ``x ≈ q * scale + offset``, offset = the
+    minimum and scale = (max - min) / (2^bits - 1) of each slice over ``axes`` (1 where it is constant)."""
+    top = 2 ** bits - 1
+    x = np.asarray(x, np.float64)
+    lo = np.min(x, axis=axes, keepdims=True)
+    hi = np.max(x, axis=axes, keepdims=True)
+    scale = _scale_dtype(np.where(hi > lo, (hi - lo) / top, 1.0))
+    q = np.clip(np.rint((x - lo) / scale.astype(np.float64)), 0, top).astype(dtype)
+    return q, scale, lo.astype(np.float32)
