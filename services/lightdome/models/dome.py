@@ -1,4 +1,4 @@
-"""Answers of the simulated dome's HTTP API that are not its own world models (``lightdome.sim.dome``
+"""Answers of the simulated dome's HTTP API that are not its own world models (``lightdome.sim.dome_world``
 keeps ``FrameMeta``, ``WorldStatus`` and ``CameraFaults`` beside the code that fills them)."""
 
 from __future__ import annotations

@@ -2,10 +2,10 @@
 
 MODELS: dict[str, str] = {
     "Scene": "lightdome.models.scene:Scene",
-    "DomeSettings": "lightdome.sim.dome:DomeSettings",
-    "DomeFrameMeta": "lightdome.sim.dome:FrameMeta",
-    "DomeWorldStatus": "lightdome.sim.dome:WorldStatus",
-    "DomeCameraFaults": "lightdome.sim.dome:CameraFaults",
+    "DomeSettings": "lightdome.sim.dome_world:DomeSettings",
+    "DomeFrameMeta": "lightdome.sim.dome_world:FrameMeta",
+    "DomeWorldStatus": "lightdome.sim.dome_world:WorldStatus",
+    "DomeCameraFaults": "lightdome.sim.dome_world:CameraFaults",
     "ServoEmulatorControl": "lightdome.sim.servos.control:ControlRequest",
 }
 APPS: dict[str, str] = {"sim-dome": "lightdome.sim.dome:create_app"}

@@ -207,7 +207,8 @@ def register(sim_app: typer.Typer) -> None:
         from urllib.parse import urlparse
 
         from lightdome.models.rig_config import RigConfig
-        from lightdome.sim.dome import DomeSettings, run_dome
+        from lightdome.sim.dome import run_dome
+        from lightdome.sim.dome_world import DomeSettings
 
         _scene(scene)  # fail early on a bad scene
         _check_renderer(renderer)
