@@ -32,6 +32,35 @@ def test_openapi_documents_have_paths():
         assert doc["paths"], f"{f.name} has no paths"
 
 
+def _service_apps():
+    import importlib
+
+    for module in schemagen.CONTRACT_MODULES:
+        for name, ref in getattr(importlib.import_module(module), "APPS", {}).items():
+            yield name, schemagen._load(ref)()
+
+
+def test_every_documented_json_route_declares_its_response_model():
+    """A route that answers JSON names its model (so the OpenAPI check sees its shape); one that answers
+    images, files or events names its response class instead."""
+    from fastapi.datastructures import DefaultPlaceholder
+    from fastapi.responses import JSONResponse
+    from fastapi.routing import APIRoute
+
+    bare, seen = [], 0
+    for name, app in _service_apps():
+        for route in app.routes:
+            if not isinstance(route, APIRoute) or not route.include_in_schema:
+                continue
+            seen += 1
+            cls = route.response_class
+            cls = cls.value if isinstance(cls, DefaultPlaceholder) else cls
+            if route.response_model is None and issubclass(cls, JSONResponse) and route.status_code != 204:
+                bare.append(f"{name} {sorted(route.methods)} {route.path}")
+    assert seen > 50, seen
+    assert bare == [], bare
+
+
 def _help(*args):
     return subprocess.run([sys.executable, "-m", "lightdome", *args, "--help"], capture_output=True,
                           text=True, timeout=60)

@@ -37,3 +37,27 @@ def test_pack_a_pipeline_store(inline_store, tmp_path):
     assert after["raw_object_bytes"] == before["raw_object_bytes"] > 0
     assert after["renderer"] < before["renderer"] / 3
     assert after["compression_ratio"] > 3 * before["compression_ratio"]
+
+
+def test_a_packed_store_keeps_no_coefficients_the_renderer_never_reads(inline_store, tmp_path):
+    url = str(tmp_path / "p.zarr")
+    shutil.copytree(inline_store, url)
+    before = BTFStore.open(url)
+    valid, coeffs = np.asarray(before.valid, bool), np.asarray(before._a("pca/coeffs"))
+    assert np.abs(coeffs[~valid]).max() > 0  # fill wrote coefficients for samples no texel saw
+    BTFStore.open(url, "r+").pack()
+    after = BTFStore.open(url)
+    packed = np.asarray(after._a("pca/coeffs"))
+    assert not packed[~valid].any()
+    rank = np.asarray(after.rank)
+    # the valid samples' residuals as the renderer reconstructs them stay those of the unpacked store, up to
+    # the quantisation of the eigen-textures (3–4 bits: docs/stores.md)
+    err = ref = 0.0
+    for p in np.flatnonzero(rank > 0):
+        k = rank[p]
+        b0 = np.asarray(before._a("pca/basis", p), np.float64)[:k].reshape(k, -1)
+        b1 = np.asarray(after._a("pca/basis", p), np.float64)[:k].reshape(k, -1)
+        r0 = coeffs[p][valid[p]][:, :k] @ b0
+        r1 = packed[p][valid[p]][:, :k] @ b1
+        err, ref = err + ((r1 - r0) ** 2).sum(), ref + (r0 ** 2).sum()
+    assert np.sqrt(err / ref) < 0.2, np.sqrt(err / ref)

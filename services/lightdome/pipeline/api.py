@@ -253,7 +253,9 @@ def create_app(settings: PipelineSettings | None = None) -> FastAPI:
         submit(celery(), board(), st.request.model_dump(), job_id)
         return status_of(job_id)
 
-    @app.get("/v1/jobs/{job_id}/events")
+    @app.get("/v1/jobs/{job_id}/events", response_class=EventSourceResponse,
+             responses={200: {"content": {"text/event-stream": {}},
+                              "description": "server-sent events, each data a JobEvent"}})
     async def job_events(job_id: str, request: Request):
         """Server-sent events: ``state``, ``stage``, ``block``, ``error``; data = JobEvent JSON.
 

@@ -220,7 +220,7 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
 
     add_object_routes(app, settings, cache, auth, _object_id)  # delete, rename, export
 
-    @app.post("/v1/objects/{object_id}/renders", dependencies=[auth],
+    @app.post("/v1/objects/{object_id}/renders", dependencies=[auth], response_class=Response,
               responses={200: {"content": {m: {} for m in output.FORMATS.values()},
                                "description": "the rendered image"},
                          404: {"description": "unknown object"}, 422: {"description": "invalid request"},

@@ -47,6 +47,11 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
     g = store.group
     names = [n for n in APPEARANCE_ARRAYS + GEOMETRY_ARRAYS if n in g]
     data = {n: store._a(n) for n in names}
+    if "pca/coeffs" in data and "samples/valid" in g:
+        # the renderer interpolates between valid samples only: the coefficients fill gave the others are
+        # never read (an unpacked store keeps them), and at 1,000 frames they were 40 % of the store
+        valid = np.asarray(store._a("samples/valid"), bool)
+        data["pca/coeffs"] = np.where(valid[..., None], data["pca/coeffs"], 0).astype(np.float32)
     new: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
     def stored(n, x):  # (stored values, scale or None, offset or None)
         dtype, axes, *more = spec.get(n, (None, None))

@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from lightdome.common.security import validate_name
 from lightdome.models.api import json_body, validation_detail
+from lightdome.models.jobs import JobStatus
 from lightdome.models.truth import scan_truth_path
 from lightdome.web.proxy import error
 from lightdome.web.settings import GatewaySettings
@@ -41,7 +42,9 @@ class ProcessRequest(BaseModel):
 def add_process_route(app: FastAPI, settings: GatewaySettings, check_token: Callable[[Request], None]) -> None:
     """Add ``POST /api/process``; ``check_token`` raises 401 unless the request's bearer token is right."""
 
-    @app.post("/api/process", tags=["dashboard"], openapi_extra=json_body(ProcessRequest))
+    # the job API's answer is passed on as it came (202 with the job's status, or its error)
+    @app.post("/api/process", tags=["dashboard"], openapi_extra=json_body(ProcessRequest), status_code=202,
+              response_model=JobStatus)
     async def process(request: Request):
         """Submit a processing job for a capture session: the gateway knows where stores live, so the
         dashboard names only the session and the object. Needs the token (forwarded to the job API).
