@@ -107,6 +107,23 @@ def supports_trigger(camera) -> bool:
 
 
 @runtime_checkable
+class DescribesScene(Protocol):
+    """Optional: a camera of a simulated world that says what it shows (the dome's camera): ``details()``
+    gives ``scene`` (name), ``scene_json``, ``lamp``, ``platform`` and ``exposure_ms``, each optional. A
+    session records them in its capture store."""
+
+    def details(self) -> dict: ...
+
+
+@runtime_checkable
+class HoldsObject(Protocol):
+    """Optional: a camera that can show the platform without the object (the synthetic camera), so a
+    session takes its background plates without asking an operator to lift the object."""
+
+    object_present: bool
+
+
+@runtime_checkable
 class RangeScanner(Protocol):
     def scan(self) -> bytes: ...  # a PLY file (mesh or point cloud), object frame of the scanner, mm
     def close(self) -> None: ...

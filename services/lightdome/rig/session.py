@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from lightdome.core.conventions import AXES
-from lightdome.hardware.protocols import CameraError, Frame, supports_trigger
+from lightdome.hardware.protocols import CameraError, DescribesScene, Frame, HoldsObject, supports_trigger
 from lightdome.models.plan import CapturePlan, estimate_plan, move_time
 from lightdome.models.rig_config import wall_seconds
 from lightdome.models.session import Progress, SessionInfo, SessionState
@@ -55,8 +55,8 @@ class _InFlight:
 
 def camera_exposure_ms(camera, default: float) -> float:
     """The camera's current exposure time (ms), for estimates."""
-    value = getattr(camera, "exposure_ms", None)
-    if value is None and callable(getattr(camera, "details", None)):
+    value = getattr(camera, "exposure_ms", None)  # a camera that keeps it (OpenCV, synthetic)
+    if value is None and isinstance(camera, DescribesScene):
         with contextlib.suppress(Exception):
             value = camera.details().get("exposure_ms")
     try:
@@ -229,9 +229,8 @@ class CaptureSession:
             "time_scale": cfg.time_scale,
             "platform": cfg.platform.model_dump(mode="json") if cfg.platform is not None else None,
         }
-        details = getattr(camera, "details", None)  # the simulated dome says what it shows
-        if callable(details):
-            d = details()
+        if isinstance(camera, DescribesScene):  # the simulated dome says what it shows
+            d = camera.details()
             if d.get("scene_json") is not None:
                 attrs["scene"] = d["scene_json"]
                 attrs["scene_name"] = d.get("scene")
@@ -254,7 +253,7 @@ class CaptureSession:
             finally:
                 world.restore_object()
             return
-        if hasattr(camera, "object_present"):  # synthetic camera
+        if isinstance(camera, HoldsObject):  # the synthetic camera
             camera.object_present = False
             try:
                 yield
