@@ -162,3 +162,23 @@ def test_clipped_pixels_are_kept_at_their_value_or_excluded_on_request(synth_cap
     assert (Wx <= Wk).all() and (Wk & ~Wx).sum() == ex[:, sat].sum()
     np.testing.assert_array_equal(Yk[Wx], Yx[Wx])  # the unclipped observations are the same
     assert (Yk[Wk & ~Wx] > 0).all()  # the clipped ones carry their (bright) value
+
+
+def test_frames_come_from_a_bounded_per_process_cache(synth_capture, monkeypatch):
+    import numpy as np
+
+    from lightdome.pipeline.stages import common
+    from lightdome.stores.capture import CaptureStore
+
+    cap = CaptureStore.open(synth_capture["capture"], mode="r")
+    direct = np.asarray(cap.read("images"))
+    monkeypatch.setenv("LIGHTDOME_FRAME_CACHE_MIB", "0")  # over the budget: streamed, nothing kept
+    common._frame_cache.clear()
+    assert np.array_equal(np.stack(list(common._frames(cap))), direct) and not common._frame_cache
+    monkeypatch.setenv("LIGHTDOME_FRAME_CACHE_MIB", "64")
+    first = np.stack(list(common._frames(cap)))
+    assert np.array_equal(first, direct) and common._frame_cache["images"].shape == direct.shape
+    kept = common._frame_cache["images"]
+    assert np.array_equal(np.stack(list(common._frames(cap))), direct)
+    assert common._frame_cache["images"] is kept  # decoded once
+    common._frame_cache.clear()

@@ -228,10 +228,42 @@ def sample_geometry(cap: CaptureStore) -> tuple[np.ndarray, np.ndarray]:
     return cams, lamps
 
 
+FRAME_CACHE_MIB_DEFAULT = 256  # env LIGHTDOME_FRAME_CACHE_MIB: a worker process keeps one capture this small
+_frame_cache: dict = {}  # {"key": ..., "images": (N, H, W, 3) uint8}: the last capture read whole
+
+
+def frame_cache_bytes() -> int:
+    import os
+
+    return int(float(os.environ.get("LIGHTDOME_FRAME_CACHE_MIB", FRAME_CACHE_MIB_DEFAULT)) * 2**20)
+
+
 def _frames(cap: CaptureStore, batch: int = 12):
-    """The capture's images in order, read a few at a time (zarr decodes a batch's chunks concurrently)."""
+    """The capture's images in order, read a few at a time (zarr decodes a batch's chunks concurrently).
+
+    A capture whose images fit in :func:`frame_cache_bytes` is decoded once per process and kept (only the
+    last such capture): every block of a job reads every frame, and decoding them was a quarter of a
+    paper-scale block's time. Bigger captures are streamed, so a worker's memory stays bounded."""
+    import json
+
+    images = damage_array(cap, "images")
+    if images.nbytes <= frame_cache_bytes():
+        key = (cap.url, images.shape, json.dumps(cap.attrs, sort_keys=True, default=str))
+        if _frame_cache.get("key") != key:
+            _frame_cache.clear()  # the old capture's frames go before the new ones are read
+            _frame_cache.update(key=key, images=np.concatenate(
+                [cap.read("images", slice(a, min(a + batch, cap.n_frames))) for a in range(0, cap.n_frames, batch)]))
+        yield from _frame_cache["images"]
+        return
     for a in range(0, cap.n_frames, batch):
         yield from cap.read("images", slice(a, min(a + batch, cap.n_frames)))
+
+
+def damage_array(cap: CaptureStore, name: str):
+    """The zarr array ``name`` of a capture (shape, dtype), :class:`DamagedStore` if it cannot be opened."""
+    from lightdome.stores import damage
+
+    return damage.array(cap.group, name, f"capture {cap.url or '?'}")
 
 
 def peak_rss_mib() -> float:
