@@ -99,6 +99,14 @@ def test_pause_resume_and_abort(short_dir):
         assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
         assert rig.client.get("/v1/sessions/pra/thumbnail").headers["x-frame-index"].isdigit()
         assert rig.client.get("/v1/sessions/pra/frames/23/image").status_code == 404
+        # and the background plates it took before the frames
+        import cv2
+
+        plate = rig.client.get("/v1/sessions/pra/backgrounds/0/image")
+        assert plate.status_code == 200 and plate.content[:4] == b"\x89PNG"
+        shown = cv2.imdecode(np.frombuffer(plate.content, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+        assert np.array_equal(shown, np.asarray(g["backgrounds"][0]))
+        assert rig.client.get("/v1/sessions/pra/backgrounds/99/image").status_code == 404
 
 
 def test_emergency_stop_fails_the_session_and_turns_torque_off(short_dir):

@@ -455,7 +455,7 @@ class RigController:
         ok = store.backgrounds_written()
         if not 0 <= index < len(ok) or not ok[index]:
             raise NotFound(f"session {name!r} has no background plate {index}")
-        return encode_png(np.asarray(store.group["backgrounds"][index]))
+        return encode_png(np.asarray(store.background(index)))
 
 
 __all__ = ["RigController", "Conflict", "NotFound", "Unavailable", "SoftLimitError"]

@@ -156,6 +156,10 @@ class CaptureStore:
     def image(self, i: int) -> np.ndarray:
         return self.read("images", i)
 
+    def background(self, i: int) -> np.ndarray:
+        """Background plate ``i`` (H, W, 3) uint8 (the platform without the object, at its λ)."""
+        return self.read("backgrounds", i)
+
     def measured_poses(self) -> np.ndarray:
         return self.read("poses/measured")
 
