@@ -67,3 +67,24 @@ def test_a_job_no_worker_takes_says_how_to_start_one(synth_capture, tmp_path):
     text = " ".join((r.stdout + r.stderr).split())
     assert "still queued" in text and "embedded SQLite broker" in text, text
     assert "lightdome worker --prefix lonely" in text and "--eager" in text, text
+
+
+def test_process_without_scan_takes_the_captures_own_and_writes_no_scan_file(synth_capture, tmp_path):
+    """No --scan: the job reads the range scan the capture session took from the capture store (scan
+    null); a capture without one is refused before any job."""
+    from lightdome.stores.capture import CaptureStore
+
+    cap = tmp_path / "cap.zarr"
+    shutil.copytree(synth_capture["capture"], cap)
+    env = {k: v for k, v in os.environ.items() if k not in ("LIGHTDOME_REDIS_URL", "LIGHTDOME_BROKER_URL")}
+    env.update(LIGHTDOME_DATA_DIR=str(tmp_path / "data"), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    out = tmp_path / "objects" / "o.zarr"
+    argv = [_exe(), "process", str(cap), "--out", str(out), "--eager", "--params", json.dumps(SMALL)]
+    r = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 2 and "holds no range scan; pass --scan" in r.stderr, r.stdout + r.stderr
+    CaptureStore.open(str(cap), mode="r+").write_scan(Path(synth_capture["scan"]).read_bytes())
+    r = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=200, cwd=REPO)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "scan: the capture's own (read from the capture store)" in r.stdout
+    assert sorted(p.name for p in out.parent.iterdir()) == ["o.zarr"]  # no <out>.scan.ply beside it
+    assert BTFStore.open(str(out)).attrs["provenance"]["scan"] is None

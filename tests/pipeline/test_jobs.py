@@ -109,6 +109,10 @@ def test_bad_input_fails_with_a_clear_reason_and_leaves_the_capture(synth_captur
         with pytest.raises(stages.JobInputError, match="scan"):
             stages.prepare({"capture": str(cap), "scan": str(bad), "out": str(tmp_path / "o.zarr"),
                             "params": PipelineParams().model_dump()})
+    # no scan file, and a capture that holds no scan of its own
+    with pytest.raises(stages.JobInputError, match="holds no range scan"):
+        stages.prepare({"capture": str(cap), "scan": None, "out": str(tmp_path / "o.zarr"),
+                        "params": PipelineParams().model_dump()})
     # a scan of another scene
     other = tmp_path / "other.ply"
     shutil.copy(scan, other)
@@ -124,6 +128,33 @@ def test_bad_input_fails_with_a_clear_reason_and_leaves_the_capture(synth_captur
     with pytest.raises(stages.JobInputError, match="missing frame"):
         stages.prepare({"capture": str(cap), "scan": scan, "out": str(tmp_path / "o.zarr"),
                         "params": PipelineParams().model_dump()})
+
+
+def test_a_job_without_a_scan_file_takes_the_captures_own_scan_and_its_truth(synth_capture, tmp_path):
+    """``scan`` null: the range scan the session took (the capture's ``scan_ply``) and its truth (the
+    capture's attribute ``scan_truth``) give the store the same scan given as a file with its sidecar does."""
+    import json
+
+    from lightdome.stores.btf import BTFStore
+    from lightdome.stores.capture import CaptureStore
+
+    cap = tmp_path / "cap.zarr"
+    shutil.copytree(synth_capture["capture"], cap)
+    scan = Path(synth_capture["scan"]).read_bytes()
+    truth = json.loads(Path(synth_capture["truth"]).read_text())
+    CaptureStore.open(str(cap), mode="r+").write_scan(scan, truth)
+    assert CaptureStore.open(str(cap)).attrs["scan_truth"] == truth
+    own, given = tmp_path / "own.zarr", tmp_path / "given.zarr"
+    stages.run_inline(JobRequest(capture=str(cap), scan=None, out=str(own),
+                                 params=PipelineParams(**SMALL)).model_dump())
+    stages.run_inline(JobRequest(capture=str(cap), scan=synth_capture["scan"], out=str(given),
+                                 params=PipelineParams(**SMALL)).model_dump())
+    assert_same_arrays(str(own), str(given))
+    a, b = BTFStore.open(str(own)).quality["alignment"], BTFStore.open(str(given)).quality["alignment"]
+    for key in ("rotation_error_deg", "translation_error_mm", "surface_rms_mm"):  # scored against the truth
+        assert a[key] == pytest.approx(b[key]), key
+    assert a["rotation_error_deg"] < 5.0
+    assert BTFStore.open(str(own)).attrs["provenance"]["scan"] is None  # the capture's own
 
 
 def test_job_api_submit_status_cancel_retry_and_events(synth_capture, redis_url, key_prefix, tmp_path):

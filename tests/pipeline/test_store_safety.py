@@ -14,10 +14,12 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from lightdome.pipeline import stages
+from lightdome.models.jobs import PipelineParams
+from lightdome.pipeline import sizing, stages
 from lightdome.pipeline.settings import PipelineSettings
 from lightdome.render.btfdata import StoreCache
 from lightdome.stores.btf import BTFStore
+from lightdome.stores.capture import CaptureStore
 from lightdome.stores.damage import DamagedStore
 from tests.conftest import REPO, wait_for
 from tests.pipeline.conftest import SMALL, digest
@@ -85,6 +87,32 @@ def test_job_api_refuses_every_out_that_would_destroy_a_store(data, redis_url, k
         assert StoreCache(data / "objects").list_ids() == ["good", "other-capture"]
     finally:
         _clean(redis_url, key_prefix)
+
+
+def test_a_job_without_a_scan_file_needs_a_capture_that_holds_a_scan(data, redis_url, key_prefix):
+    """``scan`` null: the job takes the capture's own range scan; 400 where the capture holds none."""
+    client, auth = _api(data, redis_url, key_prefix)
+    cap = data / "captures" / "cap.zarr"
+    body = {"capture": str(cap), "scan": None, "out": str(data / "objects" / "new.zarr")}
+    try:
+        for b in (body, {k: v for k, v in body.items() if k != "scan"}):  # null, or left out
+            r = client.post("/v1/jobs", json=b, headers=auth)
+            assert r.status_code == 400 and "holds no range scan" in r.json()["detail"], r.text
+        CaptureStore.open(str(cap), mode="r+").write_scan((data / "objects" / "scan.ply").read_bytes())
+        r = client.post("/v1/jobs", json={**body, "out": str(data / "objects" / "good.zarr")}, headers=auth)
+        assert r.status_code == 409 and "replace" in r.json()["detail"]  # the same refusals as with a file
+        r = client.post("/v1/jobs", json=body, headers=auth)  # no worker: it stays queued
+        assert r.status_code == 202, r.text
+        job = r.json()
+        # the patch count is chosen from the capture's own scan, as from the same scan given as a file
+        assert job["request"]["scan"] is None
+        with_file = sizing.resolve({"capture": str(cap), "scan": str(data / "objects" / "scan.ply"),
+                                    "params": PipelineParams().model_dump()})
+        assert job["request"]["params"]["n_patches"] == with_file["params"]["n_patches"]
+        assert client.post(f"/v1/jobs/{job['id']}/cancel", headers=auth).json()["state"] == "cancelled"
+    finally:
+        _clean(redis_url, key_prefix)
+
 
 
 @pytest.mark.slow

@@ -111,11 +111,15 @@ class PipelineParams(BaseModel):
 
 
 class JobRequest(BaseModel):
-    """Submit a job: a capture store and a range scan become a BTF store."""
+    """Submit a job: a capture store and a range scan become a BTF store (the scan: a file, or the one the
+    capture session took, kept in the capture store)."""
 
     model_config = ConfigDict(extra="forbid")
     capture: str = Field(..., min_length=1, description="capture store URL or path (opened read-only)")
-    scan: str = Field(..., min_length=1, description="range scan mesh (PLY); truth JSON may sit beside it")
+    scan: str | None = Field(None, min_length=1, description="range scan mesh (PLY) as a path or URL (its "
+                             "truth JSON may sit beside it); null (the default): the capture's own range "
+                             "scan, the one its session took (array scan_ply of the capture store; 400 where "
+                             "the capture holds none), its truth in the capture's attribute scan_truth")
     out: str = Field(..., min_length=1, description="BTF store to write: an absolute path inside the job "
                      "API's objects folder (or an object-storage URL). The job writes <out>.partial-<job> "
                      "and renames it to out only when it succeeded")
@@ -126,8 +130,8 @@ class JobRequest(BaseModel):
 
     @field_validator("capture", "scan", "out")
     @classmethod
-    def _no_control_characters(cls, v: str) -> str:
-        if any(ord(ch) < 32 or ord(ch) == 127 for ch in v):  # a NUL byte fails deep in os/zarr calls
+    def _no_control_characters(cls, v: str | None) -> str | None:
+        if v is not None and any(ord(ch) < 32 or ord(ch) == 127 for ch in v):  # a NUL byte fails deep in os/zarr calls
             raise ValueError("paths and URLs must not contain NUL or other control characters")
         return v
 

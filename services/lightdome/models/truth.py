@@ -16,9 +16,11 @@ simulated world provides (``lightdome.sim.scoring:SimTruth``) and registers as t
 Where the plug-in's module is not installed there is no truth: no scores (logged once), never an error.
 An error inside a plug-in surfaces.
 
-The scan's true transform is a sidecar file (:func:`scan_truth_path`, :func:`read_scan_truth`), written by
-``lightdome sim scan``, the simulated dome's ``GET /v1/scanner/truth`` and the gateway; never an array of the
-BTF store.
+The scan's true transform travels with the scan: beside a scan file it is a sidecar (:func:`scan_truth_path`,
+:func:`read_scan_truth`, written by ``lightdome sim scan``); for the range scan a capture session took and keeps
+in its capture store it is the capture's attribute ``scan_truth`` (:data:`SCAN_TRUTH_ATTR`,
+:func:`capture_scan_truth`; the same JSON, recorded by a session whose scanner knows it, e.g. the simulated
+dome's, :class:`lightdome.hardware.protocols.KnowsScanTruth`). Never an array of the BTF store.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ OFF = "none"
 SCAN_TRUTH_SUFFIX = ".truth.json"  # <scan stem>.truth.json beside <scan stem>.ply
 SCAN_TRUTH_KEY = "object_from_scan"  # 4×4: p_object = R @ p_scan + t, mm
 SCAN_TRUTH_SCENE_KEY = "scene"  # the scene's name (optional)
+SCAN_TRUTH_ATTR = "scan_truth"  # a capture's attribute: the truth of the range scan it holds (same JSON)
 
 
 # ---- the scan's true transform: a sidecar file ------------------------------------------------------------
@@ -87,14 +90,32 @@ def read_scan_truth(scan_path: str | os.PathLike) -> ScanTransform | None:
         text = path.read_text()
     try:
         d = json.loads(text)
-        T = np.asarray(d[SCAN_TRUTH_KEY], dtype=float)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+    except json.JSONDecodeError as exc:
         raise ValueError(f"scan truth {str(path)!r} is not a JSON object with a 4×4 {SCAN_TRUTH_KEY!r}: "
                          f"{exc}") from exc
+    return parse_scan_truth(d, str(path))
+
+
+def capture_scan_truth(attrs: Mapping, capture_url: str) -> ScanTransform | None:
+    """The true transform of the range scan a capture holds, from its attribute ``scan_truth`` (the JSON
+    of the sidecar), or None where the capture has none; its ``path`` reads ``<capture>#scan_truth``.
+    Raises ``ValueError`` on an attribute that is not such an object."""
+    d = attrs.get(SCAN_TRUTH_ATTR)
+    return None if d is None else parse_scan_truth(d, f"{capture_url}#{SCAN_TRUTH_ATTR}")
+
+
+def parse_scan_truth(d, where: str) -> ScanTransform:
+    """A scan truth (key ``object_from_scan``, scene name ``scene``) read from ``where``; ``ValueError``
+    where ``d`` is not such an object."""
+    try:
+        T = np.asarray(d[SCAN_TRUTH_KEY], dtype=float)
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise ValueError(f"scan truth {where!r} is not a JSON object with a 4×4 {SCAN_TRUTH_KEY!r}: "
+                         f"{exc}") from exc
     if T.shape != (4, 4):
-        raise ValueError(f"scan truth {str(path)!r}: {SCAN_TRUTH_KEY!r} is {T.shape}, not 4×4")
-    name = d.get(SCAN_TRUTH_SCENE_KEY)
-    return ScanTransform(T, name if isinstance(name, str) else None, str(path))
+        raise ValueError(f"scan truth {where!r}: {SCAN_TRUTH_KEY!r} is {T.shape}, not 4×4")
+    name = d.get(SCAN_TRUTH_SCENE_KEY) if isinstance(d, Mapping) else None
+    return ScanTransform(T, name if isinstance(name, str) else None, where)
 
 
 # ---- the contract ---------------------------------------------------------------------------------------

@@ -33,7 +33,7 @@ def _check_paths(req: JobRequest, settings: PipelineSettings) -> None:
 
     for field in ("capture", "scan", "out"):
         value = getattr(req, field)
-        if "://" in value:
+        if value is None or "://" in value:  # scan None: the capture's own
             continue  # fsspec URL: checked by the worker
         if not Path(value).is_absolute():
             raise HTTPException(400, f"{field} {value!r} is a relative path; the job API takes absolute paths "
@@ -43,7 +43,9 @@ def _check_paths(req: JobRequest, settings: PipelineSettings) -> None:
             raise HTTPException(400, f"{field} {value!r} is outside the data root {settings.data_root!r}")
     if "://" not in req.capture and not (Path(req.capture) / "zarr.json").is_file():
         raise HTTPException(400, f"capture {req.capture!r} is not a zarr store (no zarr.json)")
-    if "://" not in req.scan and not Path(req.scan).is_file():
+    if req.scan is None:
+        _check_capture_scan(req.capture)
+    elif "://" not in req.scan and not Path(req.scan).is_file():
         raise HTTPException(400, f"scan {req.scan!r} does not exist")
     if "://" in req.out:  # object storage: the same refusals where they can be read there
         from lightdome.stores.capture import store_kind
@@ -65,7 +67,7 @@ def _check_paths(req: JobRequest, settings: PipelineSettings) -> None:
         cap = Path(req.capture).resolve()
         if out == cap or out.is_relative_to(cap) or cap.is_relative_to(out):
             raise HTTPException(400, "out must not be the capture store, lie inside it or contain it")
-    if "://" not in req.scan and Path(req.scan).resolve().is_relative_to(out):
+    if req.scan is not None and "://" not in req.scan and Path(req.scan).resolve().is_relative_to(out):
         raise HTTPException(400, "out must not contain the scan")
     if is_capture_store(out):
         raise HTTPException(400, f"out {req.out!r} is (or lies inside) a capture store; captures are never "
@@ -79,6 +81,22 @@ def _check_paths(req: JobRequest, settings: PipelineSettings) -> None:
         if not req.replace:
             raise HTTPException(409, f"out {req.out!r} already holds a store; submit with \"replace\": true "
                                      "to replace it (the old store stays until the new one is complete)")
+
+
+def _check_capture_scan(capture: str) -> None:
+    """400 unless a local capture holds a range scan (a job without a scan file takes the capture's own);
+    a capture on object storage is checked by the worker (and by the sizing where it opens the capture)."""
+    from lightdome.pipeline.stages import JobInputError, open_capture
+
+    if "://" in capture:
+        return
+    try:
+        has_scan = open_capture(capture).has_scan()
+    except JobInputError as exc:
+        raise HTTPException(400, str(exc)) from exc
+    if not has_scan:
+        raise HTTPException(400, f"capture {capture!r} holds no range scan (its session took none) and the "
+                                 "job names no scan file; submit with \"scan\": a PLY file")
 
 
 def stage_durations(events: list[dict]) -> list[tuple[str, float]]:

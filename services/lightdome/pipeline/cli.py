@@ -100,7 +100,7 @@ def register(app: typer.Typer) -> None:
     def process_cmd(
         capture: str = typer.Argument(..., help="capture store (zarr), opened read-only"),
         scan: str | None = typer.Option(None, "--scan", help="range scan mesh (PLY); default: the scan the "
-                                       "capture session took, written beside --out as <out>.scan.ply"),
+                                       "capture session took, read from the capture store"),
         out: str = typer.Option(..., "--out", help="BTF store to write (zarr)"),
         eager: bool = typer.Option(False, "--eager", help="run every stage in this process (no broker)"),
         broker: str | None = typer.Option(None, "--broker", help="Celery broker URL"),
@@ -133,8 +133,9 @@ def register(app: typer.Typer) -> None:
         capture, out = absolute(capture), absolute(out)
         _check_out(capture, out, replace)
         if scan is None:
-            scan = _scan_from_capture(capture, out)
-        scan = absolute(scan)
+            _check_capture_scan(capture)
+        else:
+            scan = absolute(scan)
         p = json.loads(params) if params else {}
         if n_patches:
             p["n_patches"] = n_patches
@@ -301,24 +302,17 @@ def _check_out(capture: str, out: str, replace: bool) -> None:
             raise typer.Exit(2)
 
 
-def _scan_from_capture(capture: str, out: str) -> str:
-    """Write the capture's own range scan beside ``out`` (``<out>.scan.ply``) and return its path."""
+def _check_capture_scan(capture: str) -> None:
+    """Without --scan the job takes the capture's own range scan: exit 2 where the capture holds none."""
     from lightdome.pipeline import stages
     from lightdome.stores.damage import DamagedStore
 
     try:
-        data = stages.open_capture(capture).scan()
+        has_scan = stages.open_capture(capture).has_scan()
     except (stages.JobInputError, DamagedStore) as exc:
         typer.echo(f"job failed: {exc}", err=True)
         raise typer.Exit(1) from exc
-    if not data:
+    if not has_scan:
         typer.echo(f"capture {capture!r} holds no range scan; pass --scan SCAN.ply", err=True)
         raise typer.Exit(2)
-    if "://" in out:
-        typer.echo("with an object-storage --out, pass --scan SCAN.ply", err=True)
-        raise typer.Exit(2)
-    path = Path(out[:-5] if out.endswith(".zarr") else out).with_name(Path(out).name.removesuffix(".zarr") + ".scan.ply")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(data)
-    typer.echo(f"scan: the capture's own, written to {path}")
-    return str(path)
+    typer.echo("scan: the capture's own (read from the capture store)")

@@ -61,7 +61,7 @@ def resolve(spec: dict) -> dict:
     camera = cap.attrs.get("camera")
     if not camera:
         raise stages.JobInputError(f"capture {spec['capture']!r} has no 'camera' attribute")
-    mesh = stages.load_scan(spec["scan"])
+    mesh = stages.load_scan(spec.get("scan"), spec["capture"])
     area = mesh_area_mm2(np.asarray(mesh.vertices), np.asarray(mesh.triangles))
     try:
         n = auto_patch_count(camera, area, int(params["patch_size"]))

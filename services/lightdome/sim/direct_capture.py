@@ -88,7 +88,6 @@ def write_capture(scene: Scene | str, poses, out_url: str, *, backgrounds_lambda
         store.write_frame(i, expose(img.linear, cam, rng, noise), cmd, meas, t0 + i * exp / 1000.0, exp)
     if include_scan:
         data, truth = scan_ply(scene)
-        store.write_scan(data)
-        store.group.attrs["scan_truth"] = truth  # for scoring alignment only
+        store.write_scan(data, truth)  # the truth: attribute scan_truth, for scoring alignment only
     store.set_status("success")
     return store

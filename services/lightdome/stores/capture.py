@@ -172,8 +172,10 @@ class CaptureStore:
         return self.read("backgrounds", int(np.argmin(diffs)))
 
     # ---- range scan -------------------------------------------------------------------------------------
-    def write_scan(self, ply: bytes) -> None:
-        """Store the range scanner's PLY (scanner frame, mm) as a 1-D uint8 array ``scan_ply``."""
+    def write_scan(self, ply: bytes, truth: dict | None = None) -> None:
+        """Store the range scanner's PLY (scanner frame, mm) as a 1-D uint8 array ``scan_ply``; ``truth``
+        (a simulated scanner's true transform, the JSON of ``<scan>.truth.json``): attribute ``scan_truth``,
+        for scoring the alignment only."""
         data = np.frombuffer(ply, dtype=np.uint8)
         if "scan_ply" in self.group:
             del self.group["scan_ply"]
@@ -181,6 +183,14 @@ class CaptureStore:
                                       chunks=(max(1, min(data.size, 8 * 1024 * 1024)),))
         arr[:] = data
         self.group.attrs["scan"] = {"format": "ply", "bytes": int(data.size), "frame": "scanner, mm"}
+        if truth is not None:
+            self.group.attrs["scan_truth"] = truth
+        elif "scan_truth" in self.group.attrs:
+            del self.group.attrs["scan_truth"]  # the truth of a scan replaced
+
+    def has_scan(self) -> bool:
+        """Whether the capture holds a range scan (array ``scan_ply``), without reading it."""
+        return "scan_ply" in self.group
 
     def scan(self) -> bytes | None:
         """The range scan PLY bytes, or None when the session took no scan."""

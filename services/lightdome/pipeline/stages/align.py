@@ -65,7 +65,7 @@ def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     store = open_out(ctx)
     cam = camera_of(cap)
     poses = cap.measured_poses()
-    scan = load_scan(ctx.scan)
+    scan = load_scan(ctx.scan, ctx.capture)
     sv = np.asarray(scan.vertices, dtype=np.float64)
     sf = np.asarray(scan.triangles, dtype=np.int32)
     hv, hf, occ = store.hull()
@@ -141,7 +141,7 @@ def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
                "silhouette_score_before_refine": iou0, "silhouette_score": refined_iou,
                "candidates": len(candidates)}
     T = np.round(T, 9)  # guard against last-bit differences between machines
-    truth = scan_truth(ctx.scan)
+    truth = scan_truth(ctx.scan, cap, ctx.capture)
     verts = transform(T, sv)
     if truth is not None:
         true_v, true_f, source = true_surface(cap, truth["T"], sv, sf)

@@ -65,7 +65,8 @@ class StageContext:
         return self.request.capture
 
     @property
-    def scan(self) -> str:
+    def scan(self) -> str | None:
+        """The scan file; None: the capture's own range scan."""
         return self.request.scan
 
     @property
@@ -111,17 +112,28 @@ def read_input(path: str) -> bytes | None:
         return None
 
 
-def load_scan(path: str):
+def load_scan(path: str | None, capture: str | None = None):
     """The scan as an Open3D TriangleMesh, or JobInputError if it is missing, not a mesh, or empty. A URL
-    (``s3://bucket/scan.ply``) is read through fsspec into a temporary file (Open3D reads only files)."""
+    (``s3://bucket/scan.ply``) is read through fsspec into a temporary file (Open3D reads only files).
+    ``path`` None: the capture's own range scan (array ``scan_ply`` of the capture store ``capture``)."""
     import tempfile
 
     import open3d as o3d
 
-    if "://" in path:
-        data = read_input(path)
-        if data is None:
-            raise JobInputError(f"scan {path!r} does not exist")
+    label = f"scan {path!r}"
+    if path is None or "://" in path:
+        if path is None:
+            if capture is None:
+                raise JobInputError("the job names no scan and no capture to take it from")
+            data = open_capture(capture).scan()
+            if data is None:
+                raise JobInputError(f"capture {capture!r} holds no range scan (its session took none); "
+                                    "name a scan file")
+            label = f"the range scan of capture {capture!r}"
+        else:
+            data = read_input(path)
+            if data is None:
+                raise JobInputError(f"scan {path!r} does not exist")
         with tempfile.TemporaryDirectory(prefix="lightdome-scan-") as tmp:
             local = Path(tmp) / "scan.ply"
             local.write_bytes(data)
@@ -132,11 +144,11 @@ def load_scan(path: str):
             raise JobInputError(f"scan {path!r} does not exist")
         mesh = o3d.io.read_triangle_mesh(str(p))
     if len(mesh.triangles) == 0 or len(mesh.vertices) < 4:
-        raise JobInputError(f"scan {path!r} is not a triangle mesh or is empty "
+        raise JobInputError(f"{label} is not a triangle mesh or is empty "
                             f"({len(mesh.vertices)} vertices, {len(mesh.triangles)} triangles)")
     v = np.asarray(mesh.vertices)
     if not np.all(np.isfinite(v)):
-        raise JobInputError(f"scan {path!r} has non-finite vertices")
+        raise JobInputError(f"{label} has non-finite vertices")
     return mesh
 
 

@@ -47,8 +47,8 @@ def prepare(spec: dict | StageContext, progress: Progress = _noop) -> dict:
         raise JobInputError(f"capture {ctx.capture!r} has no background plates")
     if not np.all(np.isfinite(cap.measured_poses())):
         raise JobInputError(f"capture {ctx.capture!r} has frames without measured poses")
-    mesh = load_scan(ctx.scan)
-    truth = scan_truth(ctx.scan)
+    mesh = load_scan(ctx.scan, ctx.capture)
+    truth = scan_truth(ctx.scan, cap, ctx.capture)
     cap_scene = a.get("scene_name") or (a.get("scene") or {}).get("name")
     if truth and truth.get("scene_name") and cap_scene and truth["scene_name"] != cap_scene:
         raise JobInputError(f"the scan is of scene {truth['scene_name']!r} but the capture is of "

@@ -10,16 +10,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from lightdome.models.truth import truth_plugin
+from lightdome.models.truth import capture_scan_truth, truth_plugin
 from lightdome.pipeline.geometry import icp_point_to_plane, raycast_scene, rotation_angle, transform
 from lightdome.stores.capture import CaptureStore
 
 
-def scan_truth(scan_path: str) -> dict | None:
-    """The scan's true scan→object transform (``<scan stem>.truth.json``, :func:`~lightdome.models.truth.
-    read_scan_truth`) as ``{"T", "scene_name", "path"}``, or None where there is none (or no truth plug-in)."""
+def scan_truth(scan_path: str | None, cap: CaptureStore | None = None, capture_url: str = "") -> dict | None:
+    """The scan's true scan→object transform as ``{"T", "scene_name", "path"}``, or None where there is none
+    (or no truth plug-in): for a scan file its sidecar ``<scan stem>.truth.json`` (through the plug-in,
+    :func:`~lightdome.models.truth.read_scan_truth`); for the capture's own scan (``scan_path`` None) the
+    capture's attribute ``scan_truth`` (:func:`~lightdome.models.truth.capture_scan_truth`)."""
     plugin = truth_plugin()
-    st = plugin.scan_transform(scan_path) if plugin is not None else None
+    if plugin is None:
+        return None
+    if scan_path is not None:
+        st = plugin.scan_transform(scan_path)
+    else:
+        st = capture_scan_truth(cap.attrs if cap is not None else {}, capture_url)
     return None if st is None else {"T": st.T, "scene_name": st.scene_name, "path": st.path}
 
 
