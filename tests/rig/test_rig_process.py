@@ -143,3 +143,5 @@ def test_capture_on_the_simulated_dome_stores_frames_plates_scene_and_scan(short
         changed = (np.abs(images[i] - plate).max(axis=-1) > 30).mean()
         assert 0.02 < changed < 0.9  # the object is in the frame and not on the plate
     assert bytes(np.asarray(g["scan_ply"][:16]).tobytes()).startswith(b"ply")
+    # the dome's scanner knows where the scan really lies: recorded with it, for scoring the alignment
+    assert np.asarray(g.attrs["scan_truth"]["object_from_scan"]).shape == (4, 4)

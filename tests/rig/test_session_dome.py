@@ -70,3 +70,42 @@ def test_session_on_the_triggered_dome_camera_stores_each_frame_at_its_measured_
         err_next = np.abs(images[i][obj] - np.clip(nxt[obj], 0, 255)).mean()
         assert err < 4.0 < err_next, (i, err, err_next)  # sensor noise only, not another view
 
+
+
+def test_a_session_on_the_dome_records_its_scans_truth_and_a_job_scores_the_alignment_from_it(short_dir):
+    """The dome's scanner knows its true transform (``KnowsScanTruth``): the session keeps it in the
+    capture's attribute ``scan_truth``; a job given no scan file takes the scan and that truth from the
+    capture and scores its alignment against it."""
+    from lightdome.hardware.protocols import KnowsScanTruth
+    from lightdome.hardware.sim_devices import SimDomeScanner
+    from lightdome.models.jobs import PipelineParams
+    from lightdome.pipeline import stages
+    from lightdome.stores.capture import CaptureStore
+
+    data = RigConfig.load(SAMPLE_SIM_CONFIG).model_dump(mode="json")
+    data["serial"]["port"] = str(short_dir / "dxl")
+    data["time_scale"] = 0.0
+    with _dome(short_dir, RigConfig.model_validate(data)) as url:
+        data["camera"]["url"] = url
+        data["scanner"].update(kind="sim", url=url)
+        ctl = RigController(RigConfig.model_validate(data), short_dir / "data", monitor_interval_s=0.2)
+        with TestClient(create_app(RigSettings(token=TOKEN), controller=ctl)) as client, \
+                SimDomeScanner(url) as scanner:
+            assert isinstance(scanner, KnowsScanTruth)
+            r = client.post("/v1/sessions", json={"name": "scanned", "plan": "tiny-8"}, headers=AUTH)
+            assert r.status_code == 201, r.text
+            info = wait_for(lambda: (s := client.get("/v1/sessions/scanned").json())["state"] == "finished"
+                            and s, 120, what="the session to finish")
+            assert info["exit_status"] == "success", info["reason"]
+            truth = scanner.scan_truth()
+    cap = CaptureStore.open(info["store"])
+    assert cap.scan().startswith(b"ply") and cap.attrs["scan_truth"] == truth
+    assert np.asarray(truth["object_from_scan"]).shape == (4, 4)
+    # the job's first stages, up to the alignment, on the capture's own scan
+    spec = {"capture": info["store"], "scan": None, "out": str(short_dir / "o.zarr"),
+            "params": PipelineParams(n_patches=16, voxel_resolution=32, min_alignment_iou=0.0,
+                                     truth_frames=2).model_dump()}
+    for stage in (stages.prepare, stages.silhouettes, stages.carve, stages.align):
+        stage(spec)
+    al = stages.open_out(spec).attrs["stages"]["align"]
+    assert {"rotation_error_deg", "translation_error_mm", "surface_rms_mm"} <= al.keys()

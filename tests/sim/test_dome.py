@@ -134,7 +134,7 @@ def test_dome_captures_at_present_servo_positions(dome):
 
         ply = scanner.scan()
         assert ply.startswith(b"ply\n") and b"element face" in ply
-        assert np.asarray(scanner.truth()["scan_from_object"]).shape == (4, 4)
+        assert np.asarray(scanner.scan_truth()["scan_from_object"]).shape == (4, 4)
     finally:
         cam.close()
         scanner.close()

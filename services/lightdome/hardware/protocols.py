@@ -129,6 +129,16 @@ class RangeScanner(Protocol):
     def close(self) -> None: ...
 
 
+@runtime_checkable
+class KnowsScanTruth(Protocol):
+    """Optional: a range scanner of a simulated world that knows where its scan really lies (the dome's):
+    ``scan_truth()`` gives the JSON of ``<scan>.truth.json`` (``object_from_scan``, 4×4 mm, and the other
+    keys of ``GET /v1/scanner/truth``). A session records it with the scan, in the capture's attribute
+    ``scan_truth``, for scoring the alignment only."""
+
+    def scan_truth(self) -> dict: ...
+
+
 class HardwareError(RuntimeError):
     """A device reported a fault that needs a person or a reboot (not retried automatically)."""
 

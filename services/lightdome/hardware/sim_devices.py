@@ -124,8 +124,9 @@ class SimDomeScanner(_Client):
     def scan(self) -> bytes:
         return self._call("POST", "/v1/scanner/scan").content
 
-    def truth(self) -> dict:
-        """The true ``scan_from_object`` transform (for scoring alignment only)."""
+    def scan_truth(self) -> dict:
+        """The scan's true transform, ``object_from_scan`` and ``scan_from_object`` (for scoring alignment
+        only; :class:`~lightdome.hardware.protocols.KnowsScanTruth`)."""
         return self._call("GET", "/v1/scanner/truth").json()
 
 

@@ -26,7 +26,14 @@ from pathlib import Path
 import numpy as np
 
 from lightdome.core.conventions import AXES
-from lightdome.hardware.protocols import CameraError, DescribesScene, Frame, HoldsObject, supports_trigger
+from lightdome.hardware.protocols import (
+    CameraError,
+    DescribesScene,
+    Frame,
+    HoldsObject,
+    KnowsScanTruth,
+    supports_trigger,
+)
 from lightdome.models.plan import CapturePlan, estimate_plan, move_time
 from lightdome.models.rig_config import wall_seconds
 from lightdome.models.session import Progress, SessionInfo, SessionState
@@ -328,8 +335,8 @@ class CaptureSession:
                 self._frame_times.append(time.monotonic() - t0)
             self._settle(pending)
             scanner = ctl.scanner
-            if scanner is not None and store.scan() is None:
-                store.write_scan(scanner.scan())
+            if scanner is not None and not store.has_scan():
+                store.write_scan(scanner.scan(), self._scan_truth(scanner))
             self._finish(store, "success", None)
         except _Aborted:
             self._finish(store, "abort", "aborted on request")
@@ -338,6 +345,18 @@ class CaptureSession:
             self._finish(store, "fail", reason)
         finally:
             self._writer.shutdown(wait=True)
+
+    @staticmethod
+    def _scan_truth(scanner) -> dict | None:
+        """The scan's true transform where the scanner knows it (the simulated dome's), for the capture's
+        attribute ``scan_truth``; best effort: a scan without its truth is still a scan."""
+        if not isinstance(scanner, KnowsScanTruth):
+            return None
+        try:
+            return scanner.scan_truth()
+        except Exception as exc:  # the truth scores the alignment only: never fail the capture over it
+            log.warning("the scanner's truth is not available: %s", exc)
+            return None
 
     def _ordered_poses(self, start: dict[str, float]) -> list[list[float]]:
         """The plan's poses in travel order, starting where the rig is after the background plates."""
