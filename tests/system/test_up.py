@@ -84,8 +84,12 @@ def test_capture_job_and_render_through_the_gateway(up):
     assert r.status_code in (200, 202), r.text
     job = wait_job(up, r.json()["id"])
     assert job["state"] == "succeeded", job
-    # the dome's true scan transform went beside the scan, so the alignment is scored against it
-    assert (up.data / "objects" / "o1.scan.truth.json").is_file()
+    # the job read the scan the session took from the capture store, and the dome's true scan transform
+    # with it (the capture's attribute scan_truth), so the alignment is scored against it; the gateway
+    # wrote no file beside the object's store
+    assert job["request"]["scan"] is None
+    assert zarr.open_group(str(up.data / "captures" / "s1.zarr"), mode="r").attrs["scan_truth"]
+    assert not list((up.data / "objects").glob("o1.scan*"))
     quality = next(o for o in up.get("/api/render/v1/objects").json()["objects"] if o["id"] == "o1")["quality"]
     assert "rotation_error_deg" in quality.get("alignment", {}), quality
     objects = {o["id"] for o in up.get("/api/render/v1/objects").json()["objects"]}
@@ -182,10 +186,7 @@ def test_job_with_its_btf_store_on_s3(up, s3):
     fs.mkdir("ldtest")
     if not (up.data / "captures" / "s1.zarr").exists():
         capture(up, "s1")
-    scan = up.data / "objects" / "o1.scan.ply"
-    if not scan.exists():
-        assert up.post("/api/process", {"session": "s1", "object": "o1", "params": TINY}).status_code < 300
-    body = {"capture": str(up.data / "captures" / "s1.zarr"), "scan": str(scan),
+    body = {"capture": str(up.data / "captures" / "s1.zarr"), "scan": None,  # the capture's own scan
             "out": "s3://ldtest/o-s3.zarr", "params": TINY}
     r = up.post("/api/jobs/v1/jobs", body)
     assert r.status_code in (200, 202), r.text

@@ -25,6 +25,7 @@ import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import numpy as np
 import zarr
@@ -400,8 +401,21 @@ def jobs_router(world: World, auth) -> APIRouter:
     def status(j: dict) -> dict:
         return {k: v for k, v in j.items() if not k.startswith("_")}
 
-    @r.post("/v1/jobs", dependencies=[Depends(auth)])
+    @r.post("/v1/jobs", status_code=202, dependencies=[Depends(auth)])
     def submit(req: JobRequest):
+        # the real job API's refusals (lightdome.pipeline.api): a capture without a scan where the job
+        # names none, an existing store without replace, a second job writing one store
+        if req.scan is None and not CaptureStore.open(req.capture, mode="r").has_scan():
+            raise HTTPException(400, f"capture {req.capture!r} holds no range scan (its session took none) "
+                                     "and the job names no scan file")
+        out = Path(req.out)
+        if (out / "zarr.json").is_file() and not req.replace:
+            raise HTTPException(409, f"out {req.out!r} already holds a store; submit with \"replace\": true "
+                                     "to replace it")
+        for other in world.jobs.values():
+            if other["state"] not in ("succeeded", "failed", "cancelled") and other["request"]["out"] == req.out:
+                raise HTTPException(409, f"job {other['id']} ({other['state']}) writes {req.out!r}; wait for "
+                                         "it or cancel it first")
         jid = uuid.uuid4().hex[:8]
         world.jobs[jid] = {"id": jid, "state": "queued", "stage": None, "percent": 0.0, "eta_s": None,
                            "error": None, "blocks_done": 0, "n_blocks": 0, "created": time.time(),

@@ -11,6 +11,7 @@ import threading
 import httpx
 import numpy as np
 import pytest
+import zarr
 from fastapi.testclient import TestClient
 from PIL import Image
 
@@ -156,36 +157,51 @@ def test_process_turns_a_finished_session_into_a_job(stack):
     wait_for(lambda: httpx.get(f"{stack.web}/api/rig/v1/sessions/s1").json()["state"] == "finished", 30,
              what="session s1 to finish")
     objects = stack.root / "objects"
-    for headers in ({}, {"Authorization": "Bearer wrong"}):  # issue 16: nothing is written before the token
+    objects.mkdir(exist_ok=True)
+
+    def files() -> list[str]:  # the gateway writes nothing into the objects folder: only the jobs do
+        return sorted(str(p.relative_to(objects)) for p in objects.rglob("*"))
+
+    for headers in ({}, {"Authorization": "Bearer wrong"}):
         r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1"}, headers=headers)
         assert r.status_code == 401
-        assert not (objects / "o1.scan.ply").exists() and not (objects / "o1.scan.truth.json").exists()
+    assert files() == []
     r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1"}, headers=auth)
-    assert r.status_code == 200, r.text
+    assert r.status_code == 202, r.text
     job = r.json()
+    # the job reads the range scan the session took from the capture store: no scan file, no truth file
     assert job["request"]["capture"] == f"{stack.root}/captures/s1.zarr"
     assert job["request"]["out"] == f"{stack.root}/objects/o1.zarr"
-    # the range scan was taken out of the capture store into a PLY the workers can read
-    assert job["request"]["scan"] == f"{stack.root}/objects/o1.scan.ply"
-    scan = (objects / "o1.scan.ply").read_bytes()
-    assert scan.startswith(b"ply\n")
-    # while that job runs, nobody writes over its scan; once done, the object is replaced only on request
-    (objects / "o1.scan.ply").write_bytes(scan + b"marker")
+    assert job["request"]["scan"] is None and job["request"]["replace"] is False
+    assert files() == []
+    # a second job for the object while that one runs: the job API's 409, passed on
     r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1", "replace": True},
                    headers=auth)
     assert r.status_code == 409 and job["id"] in r.json()["detail"], r.text
-    assert (objects / "o1.scan.ply").read_bytes() == scan + b"marker"
     wait_for(lambda: httpx.get(f"{stack.web}/api/jobs/v1/jobs/{job['id']}").json()["state"] == "succeeded", 30,
              what="the job")
+    written = files()
+    assert written and all(f == "o1.zarr" or f.startswith("o1.zarr/") for f in written)  # the job's store only
     r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1"}, headers=auth)
     assert r.status_code == 409 and "replace" in r.json()["detail"], r.text
-    assert (objects / "o1.scan.ply").read_bytes() == scan + b"marker"
     r = httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "o1", "replace": True},
                    headers=auth)
-    assert r.status_code == 200 and r.json()["request"]["replace"] is True, r.text
-    assert (objects / "o1.scan.ply").read_bytes() == scan and not (objects / "o1.scan.ply.prev").exists()
+    assert r.status_code == 202 and r.json()["request"]["replace"] is True, r.text
     assert httpx.post(f"{stack.web}/api/process", json={"session": "s1", "object": "a/b"},
                       headers=auth).status_code == 422
+
+
+def test_process_answers_the_job_apis_400_for_a_capture_without_a_scan(stack):
+    auth = {"Authorization": f"Bearer {stack.token}"}
+    r = httpx.post(f"{stack.web}/api/rig/v1/sessions", json={"name": "noscan", "plan": "tiny-6"}, headers=auth)
+    assert r.status_code == 200, r.text
+    wait_for(lambda: httpx.get(f"{stack.web}/api/rig/v1/sessions/noscan").json()["state"] == "finished", 30,
+             what="session noscan to finish")
+    g = zarr.open_group(str(stack.root / "captures" / "noscan.zarr"), mode="r+")
+    del g["scan_ply"]  # a session that took no scan
+    r = httpx.post(f"{stack.web}/api/process", json={"session": "noscan"}, headers=auth)
+    assert r.status_code == 400 and "holds no range scan" in r.json()["detail"], r.text
+    assert not (stack.root / "objects").exists() or not any((stack.root / "objects").iterdir())
 
 
 def test_dashboard_files_are_served_and_load_nothing_from_outside(stack):

@@ -32,7 +32,7 @@ from lightdome.common.observability import JsonFormatter, mount_metrics  # noqa:
 from lightdome.common.security import install_guard, validate_name
 from lightdome.models.api import document_errors, error_responses
 from lightdome.models.gateway import AuthCheck, QualityPictures
-from lightdome.web.process import ProcessRequest, add_process_route, extract_scan, job_request_for  # noqa: F401
+from lightdome.web.process import ProcessRequest, add_process_route, job_request_for  # noqa: F401
 from lightdome.web.proxy import GatewayMetrics, add_proxy_routes, error, make_client
 from lightdome.web.settings import GatewaySettings
 from lightdome.web.truth import TruthRequest, add_truth_route, truth_scenes  # noqa: F401
