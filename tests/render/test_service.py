@@ -317,3 +317,93 @@ def test_renders_need_the_token_when_the_service_has_one(stores_dir):
         assert c.get("/v1/objects").status_code == 200  # reading stays open
         r = c.post("/v1/objects/cyl/renders", json=BODY, headers={"Authorization": "Bearer r-token"})
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+
+
+def _old_quality_pictures(store_url: str) -> dict:
+    """The gateway's former ``lightdome.web.quality.quality_pictures`` (plain zarr), the reference for the
+    render service's ``GET /v1/objects/{id}/quality``."""
+    import math
+
+    import zarr
+
+    from lightdome.render.quality import PHI_EDGES, THETA_EDGES
+
+    g = zarr.open_group(store_url, mode="r", zarr_format=3)
+
+    def arr(name):
+        try:
+            return np.asarray(g[name][...])
+        except KeyError:
+            return None
+
+    def cov(theta, phi):
+        phi = (np.asarray(phi, float) + 180.0) % 360.0 - 180.0
+        counts, _, _ = np.histogram2d(np.clip(theta, 0, 90), phi, bins=[THETA_EDGES, PHI_EDGES])
+        return {"theta_edges": THETA_EDGES, "phi_edges": PHI_EDGES, "counts": counts.astype(int).tolist()}
+
+    out: dict = {"status": g.attrs.get("status")}
+    rank, n_valid, rms = arr("pca/rank"), arr("quality/n_valid_samples"), arr("quality/rms_error")
+    used = n_valid > 0 if n_valid is not None else None
+    if rms is not None:
+        vals = rms[used] if used is not None else rms
+        vals = vals[np.isfinite(vals)]
+        top = float(max(1.0, np.ceil(vals.max()))) if vals.size else 1.0
+        counts, edges = np.histogram(vals, bins=20, range=(0.0, top))
+        out["residual_histogram"] = {"edges": np.asarray(edges, float).round(3).tolist(), "counts": counts.tolist(),
+                                     "what": "RMS residual error per patch, 8-bit units"}
+    if rank is not None:
+        n = len(rank)
+        out["rank_per_patch"] = rank.astype(int).tolist()
+        centres = arr("patches/centre")
+        if centres is None or len(centres) != n or not np.isfinite(centres).all():
+            cols = max(1, math.ceil(math.sqrt(n)))
+            out["patch_layout"] = {"cols": cols, "rows": max(1, math.ceil(n / cols)),
+                                   "positions": [[i % cols, i // cols] for i in range(n)], "kind": "index"}
+        else:
+            az = (np.arctan2(centres[:, 0], centres[:, 2]) + np.pi) / (2 * np.pi)
+            y = centres[:, 1]
+            v = 1.0 - (y - y.min()) / (float(y.max() - y.min()) or 1.0)
+            out["patch_layout"] = {"uv": np.stack([np.clip(az, 0, 1), np.clip(v, 0, 1)], 1).round(4).tolist(),
+                                   "kind": "cylindrical"}
+    dirs, valid = arr("samples/dirs"), arr("samples/valid")
+    if dirs is not None and valid is not None:
+        d = dirs[valid.astype(bool)]
+        out["coverage"] = {"light": cov(d[:, 0], d[:, 1]), "view": cov(d[:, 2], d[:, 3])}
+    return out
+
+
+def test_quality_pictures_of_a_store(stores_dir, tmp_path):
+    """GET /v1/objects/{id}/quality: the data the gateway's /api/quality/{id} gave for the same store; 404
+    for an unknown object, 409 naming the store for a damaged one, 422 for an unsafe name."""
+    import shutil
+
+    import zarr
+
+    shutil.copytree(stores_dir / "cyl.zarr", tmp_path / "q.zarr")
+    g = zarr.open_group(str(tmp_path / "q.zarr"), mode="r+", zarr_format=3)
+    P = g["pca/rank"].shape[0]
+    rng = np.random.default_rng(3)
+    g["quality/rms_error"][...] = np.abs(rng.normal(3, 1.5, P)).astype("float32")
+    g["quality/n_valid_samples"][...] = np.where(np.arange(P) % 5 == 0, 0, 6).astype("int32")
+    for name in ("plain", "damaged"):
+        shutil.copytree(stores_dir / "cyl.zarr", tmp_path / f"{name}.zarr")
+    shutil.rmtree(tmp_path / "plain.zarr" / "quality")  # a store without the per-patch quality arrays
+    chunk = _truncate_first_chunk(tmp_path / "damaged.zarr", "samples/dirs")
+    with TestClient(create_app(RenderSettings(stores_dir=str(tmp_path))), raise_server_exceptions=False) as c:
+        r = c.get("/v1/objects/q/quality")
+        assert r.status_code == 200, r.text
+        got = r.json()
+        assert got == _old_quality_pictures(str(tmp_path / "q.zarr"))
+        assert set(got) == {"status", "residual_histogram", "rank_per_patch", "patch_layout", "coverage"}
+        assert sum(got["residual_histogram"]["counts"]) == P - len(range(0, P, 5))
+        assert got["patch_layout"]["kind"] == "cylindrical" and len(got["rank_per_patch"]) == P
+        # a store without the quality arrays: that part is left out, not null
+        plain = c.get("/v1/objects/plain/quality").json()
+        assert "residual_histogram" not in plain and plain == _old_quality_pictures(str(tmp_path / "plain.zarr"))
+        r = c.get("/v1/objects/nothing-here/quality")
+        assert r.status_code == 404 and "unknown object 'nothing-here'" in r.json()["detail"]
+        r = c.get("/v1/objects/damaged/quality")
+        assert r.status_code == 409, r.text
+        assert "damaged.zarr" in r.json()["detail"] and "samples/dirs" in r.json()["detail"], r.text
+        assert chunk.split("/c/")[0] in r.json()["detail"]
+        assert c.get("/v1/objects/a..b/quality").status_code == 422

@@ -103,7 +103,7 @@ def test_capture_job_and_render_through_the_gateway(up):
     assert np.abs(a.astype(int) - b.astype(int)).sum() > 0, "bending did not change the image"
     truth = up.post("/api/truth", {"scene": "can", "request": REQ})
     assert truth.status_code == 200 and truth.headers["content-type"] == "image/png"
-    pics = up.get("/api/quality/o1").json()
+    pics = up.get("/api/render/v1/objects/o1/quality").json()
     assert len(pics["rank_per_patch"]) == 16 and sum(pics["residual_histogram"]["counts"]) > 0
 
 

@@ -149,6 +149,7 @@ class World:
         self.sessions: dict[str, dict] = {}
         self.jobs: dict[str, dict] = {}
         self.objects: dict[str, dict] = {}
+        self.stores: dict[str, str] = {}  # object id -> the BTF store its job wrote (the quality pictures)
         self.token = 0
         self.events: list[tuple[int, str, dict]] = []
 
@@ -383,6 +384,7 @@ def jobs_router(world: World, auth) -> APIRouter:
                 return
         obj = j["request"]["out"].rstrip("/").split("/")[-1].removesuffix(".zarr")
         write_btf(j["request"]["out"])
+        world.stores[obj] = j["request"]["out"]
         j.update(state="succeeded", percent=100.0, eta_s=0.0, finished=time.time())
         world.objects[obj] = {"id": obj, "n_patches": 16, "patch_size": 4, "n_samples": 6, "max_rank": 8,
                               "status": "complete", "scene_name": "can", "quality": report(),
@@ -496,6 +498,7 @@ def render_router(world: World, auth) -> APIRouter:
         with world.lock:
             if world.objects.pop(oid, None) is None:
                 raise HTTPException(404, f"unknown object {oid!r}")
+            world.stores.pop(oid, None)
         return {"id": oid, "action": "deleted", "previous_id": None}
 
     @r.post("/v1/objects/{oid}/rename", dependencies=[Depends(auth)])
@@ -508,7 +511,18 @@ def render_router(world: World, auth) -> APIRouter:
             if body.name in world.objects:
                 raise HTTPException(409, f"object {body.name!r} exists; choose another name")
             world.objects[body.name] = {**world.objects.pop(oid), "id": body.name}
+            if oid in world.stores:
+                world.stores[body.name] = world.stores.pop(oid)
         return {"id": body.name, "action": "renamed", "previous_id": oid}
+
+    @r.get("/v1/objects/{oid}/quality", response_model_exclude_unset=True)
+    def quality(oid: str):
+        """The real service's data of the quality pictures, from the (small) store the job wrote."""
+        from lightdome.render.quality import QualityPictures, quality_pictures
+
+        if oid not in world.objects or oid not in world.stores:
+            raise HTTPException(404, f"unknown object {oid!r}")
+        return QualityPictures.model_validate(quality_pictures(world.stores[oid])).model_dump(exclude_unset=True)
 
     @r.post("/v1/objects/{oid}/renders")
     def renders(oid: str, req: RenderRequest, alpha: bool = False):

@@ -141,7 +141,7 @@ def test_delete_asks_then_the_object_is_gone_everywhere(page, real, artifacts_di
     expect(page.locator("button[data-object=can]")).to_have_count(0)
     assert listed(base) == ["other"] and sorted(p.name for p in objects.iterdir()) == ["other.zarr"]
     assert httpx.get(f"{base}/api/render/v1/objects/can").status_code == 404
-    assert httpx.get(f"{base}/api/quality/can").status_code == 404
+    assert httpx.get(f"{base}/api/render/v1/objects/can/quality").status_code == 404
 
 
 def test_export_downloads_the_store_as_a_zip(page, real, tmp_path):

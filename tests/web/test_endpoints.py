@@ -59,7 +59,7 @@ ENDPOINTS = endpoints()
 def test_endpoints_js_is_read_whole():
     keys = {(g, k) for g, k, *_ in ENDPOINTS}
     for must in [("RIG", "jog"), ("RIG", "sessionAction"), ("JOBS", "action"), ("RENDER", "renders"),
-                 ("GATEWAY", "truth"), ("GATEWAY", "quality")]:
+                 ("GATEWAY", "truth"), ("RENDER", "quality")]:
         assert must in keys
 
 

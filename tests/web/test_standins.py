@@ -15,6 +15,7 @@ from lightdome.models.jobs import JobList, JobStatus
 from lightdome.models.plan import PlanEstimate
 from lightdome.models.session import MeasuredPose, RigHealth, ServoInfo, SessionInfo
 from lightdome.render.objects import ObjectChange
+from lightdome.render.quality import QualityPictures
 from lightdome.render.service import Health, ObjectDetail, ObjectList
 from tests.web import real_apis, standins
 
@@ -113,6 +114,8 @@ def test_standin_answers_have_the_real_shapes(client, tmp_path):
     call("render", "GET", "/healthz", Health)
     call("render", "GET", "/v1/objects", ObjectList)
     call("render", "GET", "/v1/objects/obj", ObjectDetail)
+    pics = call("render", "GET", "/v1/objects/obj/quality", QualityPictures)
+    assert {"residual_histogram", "rank_per_patch", "patch_layout", "coverage"} <= set(pics)
     assert call("render", "POST", "/v1/objects/obj/rename", ObjectChange, json={"name": "obj2"}) == \
         {"id": "obj2", "action": "renamed", "previous_id": "obj"}
     assert client.post("/render/v1/objects/obj2/rename", json={"name": "obj2"}).status_code == 409

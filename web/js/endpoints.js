@@ -39,6 +39,7 @@ export const RENDER = {
   exportZip: (id) => `/v1/objects/${encodeURIComponent(id)}/export`, // GET: the store as a zip (a download link)
   rename: (id) => `/v1/objects/${encodeURIComponent(id)}/rename`, // POST {name} (token): never replaces
   renders: (id) => `/v1/objects/${encodeURIComponent(id)}/renders`, // POST RenderRequest; ?alpha=true: RGBA PNG
+  quality: (id) => `/v1/objects/${encodeURIComponent(id)}/quality`, // GET: data of the quality pictures (QualityPictures)
 };
 
 // The gateway's own endpoints (not proxied): call("", GATEWAY.config).
@@ -47,7 +48,6 @@ export const GATEWAY = {
   config: "/api/config",             // GET: mode, scene, token_required, backends
   authCheck: "/api/auth/check",      // GET with the bearer token: 200 or 401
   process: "/api/process",           // POST {session, object?, params?}: a job for a finished session
-  quality: (id) => `/api/quality/${encodeURIComponent(id)}`, // GET: data of the quality pictures
   truth: "/api/truth",               // POST {scene, request}; ?alpha=true: RGBA PNG (alpha = object)
 };
 

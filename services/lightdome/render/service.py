@@ -5,6 +5,8 @@ Endpoints (reading needs no token; a render costs CPU, so it needs the token whe
 * ``GET /healthz``
 * ``GET /v1/objects`` — the stores with a summary each
 * ``GET /v1/objects/{id}`` — attributes and the quality report of one store
+* ``GET /v1/objects/{id}/quality`` — per-patch data of the dashboard's quality pictures (residual
+  histogram, rank per patch on a texture layout, hemisphere coverage; :mod:`lightdome.render.quality`)
 * ``DELETE /v1/objects/{id}`` and ``POST /v1/objects/{id}/rename`` (token) — remove or rename a store;
   409 while a job writes it (:mod:`lightdome.stores.objects`)
 * ``GET /v1/objects/{id}/export`` — the store as a zip stream (``<id>.zarr/...``), up to
@@ -35,13 +37,15 @@ from pydantic import BaseModel, Field
 from lightdome.common.observability import instrument
 from lightdome.common.security import install_guard, token_dependency, validate_name
 from lightdome.common.settings import ServiceSettings
-from lightdome.models.api import document_errors
+from lightdome.models.api import document_errors, error_responses
 from lightdome.models.render_request import RenderRequest
+from lightdome.stores.btf import BTFStore
 
 from . import output
 from .btfdata import DamagedStore, NotABTFStore, StoreCache, coverage
 from .engine import RenderInputError, render
 from .objects import add_object_routes
+from .quality import QualityPictures, quality_pictures
 from .raster import shared_rasterizer
 
 
@@ -217,6 +221,29 @@ def create_app(settings: RenderSettings | None = None) -> FastAPI:
         oid = _object_id(object_id)
         attrs = _open_attrs(oid)
         return ObjectDetail(**_summary_from_attrs(oid, attrs), attrs=_json_safe(attrs))
+
+    @app.get("/v1/objects/{object_id}/quality", response_model=QualityPictures,
+             response_model_exclude_unset=True,
+             responses=error_responses(404, 409, 422, e404="unknown object",
+                                       e409="the store is damaged (the detail names the store and the array)"))
+    def object_quality(object_id: str) -> QualityPictures:
+        """Per-patch data for the dashboard's quality pictures (residual histogram, rank per patch on the
+        texture layout, hemisphere coverage), read from the object's BTF store; a part whose arrays the
+        store lacks is left out."""
+        oid = _object_id(object_id)
+        _open_attrs(oid)  # 404 unknown, 409 damaged: as every object route
+        path = cache.path(oid)
+        try:
+            return quality_pictures(BTFStore.open(str(path)))
+        except FileNotFoundError as exc:  # gone since
+            raise HTTPException(404, f"unknown object {oid!r}") from exc
+        except NotABTFStore as exc:
+            raise HTTPException(404, f"{oid!r} is not a BTF store: {exc}") from exc
+        except DamagedStore as exc:
+            raise HTTPException(409, f"object {oid!r} is damaged: {exc}") from exc
+        except Exception as exc:  # anything else a broken store can raise: still say which store
+            raise HTTPException(409, f"object {oid!r} is damaged: {path.name}: cannot be read "
+                                     f"({type(exc).__name__}: {exc})") from exc
 
     add_object_routes(app, settings, cache, auth, _object_id)  # delete, rename, export
 

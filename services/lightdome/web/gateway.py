@@ -7,10 +7,10 @@ is needed.
 
 Besides the proxy: ``/healthz`` (this gateway plus every backend's ``/healthz``), ``/metrics``
 (Prometheus), ``/api/config`` (what the dashboard needs to know), ``/api/auth/check`` (is this token
-right?), ``/api/quality/{object}`` (:mod:`lightdome.web.quality`), ``POST /api/process``
+right?), ``POST /api/process``
 (:mod:`lightdome.web.process`) and, in simulated mode, ``POST /api/truth`` (:mod:`lightdome.web.truth`).
 Everything else is the dashboard's static files from ``web/``. This module builds the app
-(:func:`create_app`) and holds the health, config, auth and quality routes and the static files.
+(:func:`create_app`) and holds the health, config and auth routes and the static files.
 """
 
 from __future__ import annotations
@@ -29,11 +29,11 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 
 from lightdome.common.observability import JsonFormatter, mount_metrics  # noqa: F401 (web/cli.py)
-from lightdome.common.security import install_guard, validate_name
+from lightdome.common.security import install_guard
 from lightdome.models.api import document_errors, error_responses
-from lightdome.models.gateway import AuthCheck, QualityPictures
+from lightdome.models.gateway import AuthCheck
 from lightdome.web.process import ProcessRequest, add_process_route, job_request_for  # noqa: F401
-from lightdome.web.proxy import GatewayMetrics, add_proxy_routes, error, make_client
+from lightdome.web.proxy import GatewayMetrics, add_proxy_routes, make_client
 from lightdome.web.settings import GatewaySettings
 from lightdome.web.truth import TruthRequest, add_truth_route, truth_scenes  # noqa: F401
 
@@ -149,31 +149,6 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
     # ----------------------------------------------------------------- ground truth, capture -> job
     add_truth_route(app, settings, metrics)
     add_process_route(app, settings, _check_token)
-
-    # ----------------------------------------------------------------- quality pictures
-    @app.get("/api/quality/{object_id}", tags=["dashboard"], response_model=QualityPictures,
-             response_model_exclude_unset=True,
-             responses=error_responses(404, 409, 422, 503, e404="no BTF store of that name",
-                                       e409="the store cannot be read (being written, or damaged)",
-                                       e503="the gateway has no --objects-dir"))
-    async def quality(object_id: str):
-        """Per-patch data for the quality pictures (residual histogram, rank per patch on the texture
-        layout, hemisphere coverage), read from the object's BTF store in --objects-dir."""
-        try:
-            validate_name(object_id, "object name")
-        except ValueError as exc:
-            return error(422, str(exc))
-        if settings.objects_dir is None:
-            return error(503, "the gateway has no --objects-dir, so it cannot read BTF stores")
-        path = Path(settings.objects_dir) / f"{object_id}.zarr"
-        if not path.exists():
-            return error(404, f"no BTF store for object {object_id!r} in {settings.objects_dir}")
-        from lightdome.web.quality import quality_pictures
-
-        try:
-            return await asyncio.to_thread(quality_pictures, str(path))
-        except Exception as exc:  # a store being written or damaged: say which and why
-            return error(409, f"cannot read the BTF store of {object_id!r}: {exc}")
 
     # ----------------------------------------------------------------- the reverse proxy
     add_proxy_routes(app, settings, metrics)  # after the gateway's own /api/... routes

@@ -191,12 +191,12 @@ export function mount(main, ctx, args = []) {
   }
 
   /** Figures from the BTF store's quality report (the render service's object, `quality`), pictures'
-   * data from the gateway. The job API keeps no report of its own: the store is where it lives. */
+   * data from the render service too (GET /v1/objects/{id}/quality). The job API keeps no report of its own: the store is where it lives. */
   async function loadReport(j) {
     const obj = objectOf(j);
     const [figures, pictures] = await Promise.all([
       call("render", RENDER.object(obj)).then((o) => o.quality || {}),
-      call("", GATEWAY.quality(obj)).catch(() => ({})),
+      call("render", RENDER.quality(obj)).catch(() => ({})),
     ]);
     return { ...figures, ...pictures };
   }

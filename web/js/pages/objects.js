@@ -2,7 +2,7 @@
 // delete (token; each asks first in a dialog, and the render service refuses while a job writes the object);
 // export, a plain download link of the store as a zip.
 import { call, fmtNum, h, toast } from "../api.js";
-import { GATEWAY, RENDER, api } from "../endpoints.js";
+import { RENDER, api } from "../endpoints.js";
 import { renderReport } from "./jobs.js";
 
 // The paper's can (72 images): images per patch and channel.
@@ -122,7 +122,7 @@ export function mount(main, ctx, args = []) {
         h("p", {}, `Compression ratio: ${fmtNum(q.compression_ratio, 1)} · patches: ${o.n_patches ?? q.n_patches ?? "–"} of ${o.patch_size ?? "?"}×${o.patch_size ?? "?"} texels · samples: ${o.n_samples ?? "–"}` + (o.scene_name ? ` · scene: ${o.scene_name}` : "")),
         h("h2", {}, "Provenance"), h("div", { class: "table-wrap" }, provenanceTable(prov)),
         h("h2", {}, "Quality"), pictures);
-      const pics = await call("", GATEWAY.quality(id)).catch(() => ({}));
+      const pics = await call("render", RENDER.quality(id)).catch(() => ({}));
       renderReport(pictures, { ...q, ...pics });
     } catch (e) {
       // a damaged store cannot be shown, but it can still be renamed or deleted

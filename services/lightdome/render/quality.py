@@ -1,27 +1,74 @@
-"""Data for the dashboard's quality pictures, read straight from a BTF store (docs/stores.md).
+"""``GET /v1/objects/{id}/quality``: data for the dashboard's quality pictures, read from a BTF store
+(docs/stores.md) through :class:`~lightdome.stores.btf.BTFStore`.
 
 The job's quality report (``attrs.quality``) holds averages; the pictures need per-patch values:
 a histogram of the per-patch RMS residual error, the PCA rank of each patch placed on a texture layout,
 and how densely the captured samples cover the local view and light hemispheres. All of it comes from
-arrays every BTF store has, with plain zarr, so this works for any store the render service can read.
+arrays every BTF store has; a part whose arrays the store lacks is left out. An array that cannot be read
+raises :class:`~lightdome.stores.damage.DamagedStore` naming the store and the array.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
-import zarr
+from pydantic import BaseModel, Field
+
+from lightdome.stores.btf import BTFStore
 
 THETA_EDGES = list(range(0, 91, 10))  # degrees from the patch normal
 PHI_EDGES = list(range(-180, 181, 15))  # degrees from the patch's t axis
 
 
-def _array(g: zarr.Group, name: str) -> np.ndarray | None:
-    try:
-        return np.asarray(g[name][...])
-    except KeyError:
-        return None
+class ResidualHistogram(BaseModel):
+    edges: list[float]
+    counts: list[int]
+    what: str
+
+
+class IndexLayout(BaseModel):
+    """Patches on a square grid in index order (the store has no usable patch centres)."""
+
+    kind: Literal["index"]
+    cols: int
+    rows: int
+    positions: list[list[int]] = Field(..., description="(column, row) per patch")
+
+
+class CylindricalLayout(BaseModel):
+    """Patches on an unwrapped texture layout: u = azimuth about +Y, v = height (top at 0)."""
+
+    kind: Literal["cylindrical"]
+    uv: list[list[float]] = Field(..., description="(u, v) in [0, 1] per patch")
+
+
+class HemisphereCounts(BaseModel):
+    theta_edges: list[float] = Field(..., description="degrees from the patch normal")
+    phi_edges: list[float] = Field(..., description="degrees from the patch's t axis")
+    counts: list[list[int]] = Field(..., description="valid samples per (θ, φ) bin")
+
+
+class Coverage(BaseModel):
+    light: HemisphereCounts
+    view: HemisphereCounts
+
+
+class QualityPictures(BaseModel):
+    """GET /v1/objects/{id}/quality: per-patch data of a BTF store for the quality pictures. A part whose
+    arrays the store lacks is left out (not null)."""
+
+    status: str | None = Field(None, description="the store's attrs.status")
+    residual_histogram: ResidualHistogram | None = None
+    rank_per_patch: list[int] | None = None
+    patch_layout: IndexLayout | CylindricalLayout | None = Field(None, discriminator="kind")
+    coverage: Coverage | None = None
+
+
+def _array(store: BTFStore, name: str) -> np.ndarray | None:
+    """``name`` as a numpy array (quantised arrays as their values), None where the store has none."""
+    return np.asarray(store._a(name)) if store.has(name) else None
 
 
 def _coverage(theta: np.ndarray, phi: np.ndarray) -> dict:
@@ -46,11 +93,10 @@ def _layout(centres: np.ndarray | None, n: int) -> dict:
     return {"uv": np.stack([np.clip(az, 0, 1), np.clip(v, 0, 1)], 1).round(4).tolist(), "kind": "cylindrical"}
 
 
-def quality_pictures(store_url: str) -> dict:
-    """Residual histogram, rank per patch with layout, and hemisphere coverage of one BTF store."""
-    g = zarr.open_group(store_url, mode="r", zarr_format=3)
-    if "lightdome_btf_version" not in g.attrs:
-        raise ValueError(f"{store_url} is not a lightdome BTF store")
+def quality_pictures(store: BTFStore | str) -> dict:
+    """Residual histogram, rank per patch with layout, and hemisphere coverage of one BTF store (or its
+    URL); :class:`~lightdome.stores.btf.NotABTFStore` or ``DamagedStore`` where it cannot be read."""
+    g = store if isinstance(store, BTFStore) else BTFStore.open(str(store))
     out: dict = {"status": g.attrs.get("status")}
     rank = _array(g, "pca/rank")
     n_valid = _array(g, "quality/n_valid_samples")
