@@ -100,8 +100,9 @@ def test_render_service(tmp_path):
 def test_sim_dome():
     from lightdome.sim.dome import DomeSettings, create_app
 
+    # the truth renderer fails at once (502, documented): fuzzing checks the route, not Open3D's speed
     app = create_app(DomeSettings(token=TOKEN, allowed_hosts=HOSTS, width=64, height=48, seed=0,
-                                   time_scale=0))
+                                   time_scale=0, truth_command=[sys.executable, "-c", "raise SystemExit(3)"]))
     check(app, known={"index": ["0"]})
 
 
@@ -111,8 +112,7 @@ def test_gateway(tmp_path):
 
     closed = "http://127.0.0.1:9"  # discard port: nothing listens, so proxied calls answer 502 at once
     settings = GatewaySettings(token=TOKEN, allowed_hosts=HOSTS, rig_url=closed, jobs_url=closed,
-                               render_url=closed, dome_url=None, captures_dir=tmp_path, objects_dir=tmp_path,
-                               truth_command=[sys.executable, "-c", "raise SystemExit(3)"])
+                               render_url=closed, dome_url=closed, captures_dir=tmp_path, objects_dir=tmp_path)
     check(create_app(settings))
 
 

@@ -259,3 +259,88 @@ def test_world_time_scale_sets_the_camera_and_the_servo_emulator():
         assert c.get("/v1/world").json()["emulator_time_scale"] == 0
     finally:
         world.close()
+
+
+TRUTH_REQ = {"camera": {"position": [0, 100, 500], "width": 32, "height": 24},
+             "lights": [{"direction": [0.3, 0.5, 1.0]}]}
+
+
+def test_truth_route_gives_the_simulators_exact_image():
+    """POST /v1/truth (the dashboard's "compare with truth", through the gateway's /api/dome/): the PNG of
+    `lightdome sim truth` for the request, RGBA with the object's pixels on ?alpha=true."""
+    import io
+
+    from fastapi.testclient import TestClient
+    from PIL import Image
+
+    from lightdome.models.render_request import RenderRequest
+    from lightdome.sim.dome import DomeSettings, create_app
+    from lightdome.sim.truth import LABEL_OBJECT
+
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    with TestClient(create_app(DomeSettings(token=TOKEN, scene="can"))) as c:
+        r = c.post("/v1/truth?alpha=true", json={"scene": "can", "request": TRUTH_REQ}, headers=auth)
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png", r.text
+        rgba = np.asarray(Image.open(io.BytesIO(r.content)))
+        plain = c.post("/v1/truth", json={"request": TRUTH_REQ}, headers=auth)  # the dome's scene: can
+        assert plain.status_code == 200
+        rgb = np.asarray(Image.open(io.BytesIO(plain.content)))
+        metrics = c.get("/metrics").text
+    assert rgba.shape == (24, 32, 4) and rgb.shape == (24, 32, 3)
+    assert np.array_equal(rgba[..., :3], rgb)
+    truth = TruthRenderer(load_scene("can")).render_request(RenderRequest.model_validate(TRUTH_REQ))
+    obj = truth.labels == LABEL_OBJECT
+    assert obj.sum() > 20
+    assert np.array_equal(rgba[..., 3] == 255, obj) and set(np.unique(rgba[..., 3])) <= {0, 255}
+    assert np.array_equal(rgb[obj], truth.image[obj])
+    assert "lightdome_dome_truth_seconds_count 2.0" in metrics
+
+
+def test_truth_route_needs_the_token_and_a_scene_name_never_a_path():
+    from fastapi.testclient import TestClient
+
+    from lightdome.sim.dome import DomeSettings, create_app
+    from lightdome.sim.scenes import SCENE_FILES
+
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    never = ["/bin/sh", "-c", "echo the renderer must not run >&2; exit 1"]  # checks come first
+    with TestClient(create_app(DomeSettings(token=TOKEN, scene="can", truth_command=never))) as c:
+        assert c.post("/v1/truth", json={"scene": "can", "request": TRUTH_REQ}).status_code == 401
+        r = c.post("/v1/truth", json={"scene": "can", "request": TRUTH_REQ},
+                   headers={"Authorization": "Bearer wrong"})
+        assert r.status_code == 401
+        bad = c.post("/v1/truth", json={"scene": "can", "request": {**TRUTH_REQ, "lights": []}}, headers=auth)
+        assert bad.status_code == 422 and "lights" in str(bad.json()["detail"])
+        # never a path: a file that exists answers as any unknown name does, a shipped scene file by name only
+        for scene in ("../etc/passwd", "pyproject.toml", str(SCENE_FILES / "can-dark.yaml"), "nosuch"):
+            r = c.post("/v1/truth", json={"scene": scene, "request": TRUTH_REQ}, headers=auth)
+            assert r.status_code == 422, (scene, r.text)
+            assert r.json()["detail"].startswith(f"unknown scene {scene!r}: use one of can"), r.text
+        r = c.post("/v1/truth", json={"scene": "can-dark", "request": TRUTH_REQ}, headers=auth)
+        assert r.status_code == 502 and "the renderer must not run" in r.json()["detail"]
+
+
+def test_truth_renders_one_at_a_time_and_bounded():
+    """A second POST /v1/truth while one runs: 503 with Retry-After; one past truth_timeout_s: 504."""
+    import sys
+    import threading
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from lightdome.sim.dome import DomeSettings, create_app
+
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    slow = [sys.executable, "-c", "import time; time.sleep(30)"]
+    with TestClient(create_app(DomeSettings(token=TOKEN, truth_command=slow, truth_timeout_s=2))) as c:
+        first: list = []
+        t = threading.Thread(target=lambda: first.append(
+            c.post("/v1/truth", json={"scene": "can", "request": TRUTH_REQ}, headers=auth)))
+        t0 = time.monotonic()
+        t.start()
+        time.sleep(0.7)
+        r = c.post("/v1/truth", json={"scene": "can", "request": TRUTH_REQ}, headers=auth)
+        assert r.status_code == 503 and r.headers["retry-after"] == "1", r.text
+        t.join(20)
+        assert first[0].status_code == 504 and "longer than 2.0 s" in first[0].json()["detail"]
+        assert time.monotonic() - t0 < 10  # killed at the timeout, not after the 30 s

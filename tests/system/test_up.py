@@ -101,7 +101,7 @@ def test_capture_job_and_render_through_the_gateway(up):
     a, b = (np.asarray(Image.open(io.BytesIO(x.content))) for x in (plain, bent))
     assert a.shape[:2] == (64, 64) and a.any(), "the render is empty"
     assert np.abs(a.astype(int) - b.astype(int)).sum() > 0, "bending did not change the image"
-    truth = up.post("/api/truth", {"scene": "can", "request": REQ})
+    truth = up.post("/api/dome/v1/truth", {"scene": "can", "request": REQ})
     assert truth.status_code == 200 and truth.headers["content-type"] == "image/png"
     pics = up.get("/api/render/v1/objects/o1/quality").json()
     assert len(pics["rank_per_patch"]) == 16 and sum(pics["residual_histogram"]["counts"]) > 0

@@ -65,17 +65,16 @@ class Stack:
 
 
 def start_gateway(port: int, log: Path, *, rig: str | None, jobs: str | None, render: str | None,
-                  objects_dir: Path, mode: str = "sim", token: str = TOKEN) -> subprocess.Popen:
+                  objects_dir: Path, mode: str = "sim", token: str = TOKEN, dome: str | None = None
+                  ) -> subprocess.Popen:
     argv = commands.argv(commands.web(port=port, rig_url=rig, jobs_url=jobs, render_url=render,
-                                      objects_dir=objects_dir, mode=mode, scene="can"))
-    env = {"LIGHTDOME_TOKEN": token,
-           "LIGHTDOME_TRUTH_COMMAND": f"{sys.executable} {STANDINS} truth"}
-    return start(argv, log, env)
+                                      objects_dir=objects_dir, mode=mode, scene="can", dome_url=dome))
+    return start(argv, log, {"LIGHTDOME_TOKEN": token})
 
 
 @pytest.fixture
 def stack(tmp_path, request):
-    """Stand-in rig/jobs/render in one process and the real gateway (``lightdome web``) in front.
+    """Stand-in rig/jobs/render/dome in one process and the real gateway (``lightdome web``) in front.
 
     Parametrise indirectly with {"render_down": True} to leave the render service unreachable.
     """
@@ -88,7 +87,7 @@ def stack(tmp_path, request):
     procs = {"standins": start(standins_argv, tmp_path / "standins.log")}
     render = f"http://127.0.0.1:{free_port()}" if opts.get("render_down") else f"{backends}/render"
     procs["web"] = start_gateway(wport, tmp_path / "web.log", rig=f"{backends}/rig", jobs=f"{backends}/jobs",
-                                 render=render, objects_dir=tmp_path / "objects")
+                                 render=render, objects_dir=tmp_path / "objects", dome=f"{backends}/dome")
     try:
         wait_for(lambda: healthy(f"{backends}/rig/healthz"), 60, what="stand-in backends")
         wait_for(lambda: healthy(f"http://127.0.0.1:{wport}/healthz"), 60, what="gateway")

@@ -13,6 +13,7 @@ SERVICES = {
     "rig": ("lightdome.rig.contract", "rig"),
     "jobs": ("lightdome.pipeline.contract", "pipeline"),
     "render": ("lightdome.render.contract", "render"),
+    "dome": ("lightdome.sim.contract", "sim-dome"),  # /api/dome/ on a gateway in simulated mode
     "gateway": ("lightdome.web.contract", "web"),
 }
 METHODS = ("get", "post", "put", "patch", "delete")

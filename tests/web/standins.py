@@ -1,4 +1,4 @@
-"""Small stand-in backends for the gateway and dashboard tests (rig, job API, render service).
+"""Small stand-in backends for the gateway and dashboard tests (rig, job API, render service, dome).
 
 They follow the documented APIs of the real services (``lightdome.models.session``, ``.jobs``,
 ``.render_request``) with the same request models, so validation errors look the same, but they do no
@@ -8,11 +8,11 @@ a render is a PNG whose pixels follow the request (so moving a slider changes th
 ``?alpha=true`` RGBA, alpha 255 on the object's disc, and the ``X-Lightdome-Coverage`` header of the real
 service (``lightdome.render.btfdata.coverage``) against the directions of a paper-72 capture.
 
-One process serves all three under /rig, /jobs and /render, sharing state, so a finished job's object
+One process serves them under /rig, /jobs, /render and /dome, sharing state, so a finished job's object
 shows up in the render service. Run: ``python tests/web/standins.py --port P --token T``.
-Also ``python tests/web/standins.py truth --scene S --request R.json -o out.png`` stands in for
-``lightdome sim truth`` (the same picture as the render with noise on the object and a disc a little
-larger, so PSNR is finite and the object mask is the union of two; ``--alpha``: RGBA as the real one).
+The dome's ``POST /v1/truth`` stands in for the simulator's ground truth (the same picture as the render
+with noise on the object and a disc a little larger, so PSNR is finite and the object mask is the union of
+two; ``?alpha=true``: RGBA as the real one).
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import argparse
 import asyncio
 import io
 import json
-import sys
 import threading
 import time
 import uuid
@@ -30,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
-from fastapi.responses import Response
+from fastapi.responses import JSONResponse, Response
 from PIL import Image
 from pydantic import BaseModel, ConfigDict
 from sse_starlette.sse import EventSourceResponse
@@ -40,6 +39,7 @@ from lightdome.models.jobs import STAGES, JobRequest
 from lightdome.models.render_request import RenderRequest
 from lightdome.models.session import JogRequest, RebootRequest, StartSession
 from lightdome.render.objects import RenameRequest
+from lightdome.sim.dome_truth import TruthRequest
 from lightdome.stores.capture import CaptureStore
 
 AXES = {"alpha": (1, -180, 180), "beta": (2, -90, 90), "gamma": (3, -180, 180), "lambda": (4, -5, 175)}
@@ -539,6 +539,35 @@ def render_router(world: World, auth) -> APIRouter:
     return r
 
 
+def dome_router(auth) -> APIRouter:
+    """The simulated dome's routes the gateway and the dashboard use: health and ground truth (the same
+    picture as the render with noise on the object and a disc a little larger, so PSNR is finite and the
+    object mask is the union of two; the real one runs ``lightdome sim truth``: lightdome.sim.dome_truth)."""
+    r = APIRouter()
+    busy = threading.Lock()
+
+    @r.get("/healthz")
+    def healthz():
+        return {"ok": True, "scene": "can", "emulator": False}
+
+    @r.post("/v1/truth", dependencies=[Depends(auth)])
+    def truth(body: TruthRequest, alpha: bool = False):
+        scene = body.scene or "can"
+        if scene not in ("can", "cloth", "dog"):  # the real dome's answer for a name it does not offer
+            raise HTTPException(422, f"unknown scene {scene!r}: use one of can, cloth, dog")
+        if not busy.acquire(blocking=False):
+            return JSONResponse({"detail": "a ground-truth render is already running; retry shortly"},
+                                status_code=503, headers={"Retry-After": "1"})
+        try:
+            time.sleep(0.05)
+            img, mask = picture(body.request, jitter=3, grow=0.02)
+        finally:
+            busy.release()
+        return Response(png(img, mask if alpha else None), media_type="image/png")
+
+    return r
+
+
 def create_app(token: str | None, frame_interval: float = 0.15, job_step: float = 0.15,
                data_dir: str = "/tmp") -> FastAPI:
     world = World(frame_interval, job_step, data_dir)
@@ -547,29 +576,12 @@ def create_app(token: str | None, frame_interval: float = 0.15, job_step: float 
     app.include_router(rig_router(world, auth), prefix="/rig")
     app.include_router(jobs_router(world, auth), prefix="/jobs")
     app.include_router(render_router(world, auth), prefix="/render")
+    app.include_router(dome_router(auth), prefix="/dome")
     app.state.world = world
     return app
 
 
-def truth_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser()
-    p.add_argument("--scene", required=True)
-    p.add_argument("--request", required=True)
-    p.add_argument("-o", "--out", required=True)
-    p.add_argument("--alpha", action="store_true")
-    a = p.parse_args(argv)
-    if a.scene not in ("can", "cloth", "dog"):
-        print(f"error: unknown scene {a.scene!r}", file=sys.stderr)
-        return 2
-    req = RenderRequest.model_validate_json(open(a.request).read())
-    img, mask = picture(req, jitter=3, grow=0.02)
-    open(a.out, "wb").write(png(img, mask if a.alpha else None))
-    return 0
-
-
 def main() -> None:
-    if len(sys.argv) > 1 and sys.argv[1] == "truth":
-        raise SystemExit(truth_main(sys.argv[2:]))
     import uvicorn
 
     p = argparse.ArgumentParser()

@@ -371,7 +371,7 @@ def _shown_pair(page, stack):
     oid = page.locator("#render-object").input_value()
     r = httpx.post(f"{stack.web}/api/render/v1/objects/{oid}/renders?alpha=true", json=req, timeout=30,
                    headers={"Authorization": f"Bearer {stack.token}"})
-    t = httpx.post(f"{stack.web}/api/truth?alpha=true", json={"scene": "can", "request": req}, timeout=60,
+    t = httpx.post(f"{stack.web}/api/dome/v1/truth?alpha=true", json={"scene": "can", "request": req}, timeout=60,
                    headers={"Authorization": f"Bearer {stack.token}"})
     assert r.status_code == 200 and t.status_code == 200
     return metric.decode(r.content), metric.decode(t.content), r.headers

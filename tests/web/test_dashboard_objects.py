@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import re
 import shutil
+import sys
 
 import httpx
 import pytest
@@ -17,7 +18,7 @@ import zarr
 
 from lightdome.stack import commands
 from tests.conftest import stop_process, wait_for
-from tests.web.conftest import TOKEN, free_port, healthy, start, start_gateway
+from tests.web.conftest import STANDINS, TOKEN, free_port, healthy, start, start_gateway
 
 pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import expect  # noqa: E402
@@ -44,17 +45,22 @@ def cylinder(tmp_path_factory):
 
 @pytest.fixture
 def real(tmp_path, cylinder):
-    """The real render service over ``objects/`` (``can`` and ``other``) and the real gateway in front."""
+    """The real render service over ``objects/`` (``can`` and ``other``) and the real gateway in front; the
+    stand-in dome (tests/web/standins.py) for the ground truth."""
     objects = tmp_path / "objects"
     objects.mkdir()
     for name in ("can", "other"):
         shutil.copytree(cylinder, objects / f"{name}.zarr")
-    rport, wport = free_port(), free_port()
-    render = f"http://127.0.0.1:{rport}"
+    rport, wport, dport = free_port(), free_port(), free_port()
+    render, standins = f"http://127.0.0.1:{rport}", f"http://127.0.0.1:{dport}"
     procs = [start(commands.argv(commands.render(stores=objects, port=rport)), tmp_path / "render.log",
-                   {"LIGHTDOME_TOKEN": TOKEN, "PYOPENGL_PLATFORM": "egl"})]
-    procs.append(start_gateway(wport, tmp_path / "web.log", rig=None, jobs=None, render=render, objects_dir=objects))
+                   {"LIGHTDOME_TOKEN": TOKEN, "PYOPENGL_PLATFORM": "egl"}),
+             start([sys.executable, str(STANDINS), "--port", str(dport), "--token", TOKEN,
+                    "--data-dir", str(tmp_path / "captures")], tmp_path / "standins.log")]
+    procs.append(start_gateway(wport, tmp_path / "web.log", rig=None, jobs=None, render=render, objects_dir=objects,
+                               dome=f"{standins}/dome"))
     try:
+        wait_for(lambda: healthy(f"{standins}/dome/healthz"), 60, what="stand-in dome")
         wait_for(lambda: healthy(f"{render}/healthz"), 90, what="render service")
         wait_for(lambda: healthy(f"http://127.0.0.1:{wport}/healthz"), 60, what="gateway")
         yield f"http://127.0.0.1:{wport}", objects

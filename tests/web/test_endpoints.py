@@ -15,7 +15,7 @@ from tests.conftest import REPO
 from tests.web import real_apis
 
 JS = REPO / "web" / "js"
-GROUPS = {"RIG": "rig", "JOBS": "jobs", "RENDER": "render", "GATEWAY": "gateway"}
+GROUPS = {"RIG": "rig", "JOBS": "jobs", "RENDER": "render", "DOME": "dome", "GATEWAY": "gateway"}
 ENTRY = re.compile(r"""^\s*(?P<key>\w+):\s*(?:"(?P<lit>[^"]*)"|\((?P<args>[^)]*)\)\s*=>\s*`(?P<tpl>[^`]*)`)\s*,"""
                    r"""\s*(?://\s*(?P<comment>.*))?$""")
 SAMPLE = {"id": "x-1", "i": "0"}  # what a parameter without a fixed set stands for
@@ -59,7 +59,7 @@ ENDPOINTS = endpoints()
 def test_endpoints_js_is_read_whole():
     keys = {(g, k) for g, k, *_ in ENDPOINTS}
     for must in [("RIG", "jog"), ("RIG", "sessionAction"), ("JOBS", "action"), ("RENDER", "renders"),
-                 ("GATEWAY", "truth"), ("RENDER", "quality")]:
+                 ("DOME", "truth"), ("RENDER", "quality")]:
         assert must in keys
 
 

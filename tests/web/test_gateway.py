@@ -115,31 +115,50 @@ def test_health_is_green_and_metrics_count_requests(stack):
     assert "lightdome_gateway_upstream_seconds_bucket" in m
 
 
-def test_truth_renders_png_and_validates(stack):
+def test_truth_is_the_domes_proxied_in_sim_mode(stack):
+    """The dashboard's ground truth is the simulated dome's POST /v1/truth, through /api/dome/: the token
+    goes through, the dome's answers (PNG, 422) come back; the gateway renders nothing itself."""
     auth = {"Authorization": f"Bearer {stack.token}"}
-    assert httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": REQ}).status_code == 401
-    r = httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": REQ}, timeout=60, headers=auth)
+    assert httpx.post(f"{stack.web}/api/dome/v1/truth", json={"scene": "can", "request": REQ}).status_code == 401
+    r = httpx.post(f"{stack.web}/api/dome/v1/truth", json={"scene": "can", "request": REQ}, timeout=60, headers=auth)
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     assert Image.open(io.BytesIO(r.content)).size == (32, 32)
-    bad = httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": {**REQ, "lights": []}}, headers=auth)
+    bad = httpx.post(f"{stack.web}/api/dome/v1/truth", json={"scene": "can", "request": {**REQ, "lights": []}},
+                     headers=auth)
     assert bad.status_code == 422 and "lights" in json.dumps(bad.json()["detail"])
-    assert httpx.post(f"{stack.web}/api/truth", json={"scene": "../etc", "request": REQ},
-                      headers=auth).status_code == 422
-    # never a path: a file that exists in the gateway's folder answers as any unknown name does
-    for scene in ("pyproject.toml", "README.md", "no-such-file.yaml"):
-        r = httpx.post(f"{stack.web}/api/truth", json={"scene": scene, "request": REQ}, headers=auth)
-        assert r.status_code == 422 and r.json()["detail"].startswith(f"unknown scene {scene!r}: use one of can")
-    r = httpx.post(f"{stack.web}/api/truth", json={"scene": "nosuch", "request": REQ}, timeout=60, headers=auth)
-    assert r.status_code == 422 and "unknown scene" in r.json()["detail"]
-    with TestClient(create_app(GatewaySettings(mode="hardware", token=None))) as c:
-        assert c.post("/api/truth", json={"scene": "can", "request": REQ}).status_code == 404
+    r = httpx.post(f"{stack.web}/api/dome/v1/truth", json={"scene": "nosuch", "request": REQ}, headers=auth)
+    assert r.status_code == 422 and r.json()["detail"].startswith("unknown scene 'nosuch'")
+    # the gateway's own /api/truth is gone: an unknown API path
+    r = httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": REQ}, headers=auth)
+    assert r.status_code == 404 and "no such API path" in r.json()["detail"]
+    config = httpx.get(f"{stack.web}/api/config").json()
+    assert config["truth_available"] is True and config["backends"]["dome"] is True
+    assert httpx.get(f"{stack.web}/healthz").json()["backends"]["dome"]["ok"] is True
+
+
+def test_dome_is_404_in_hardware_mode_and_503_when_unset():
+    with TestClient(create_app(GatewaySettings(mode="hardware", token=None, dome_url="http://127.0.0.1:9"))) as c:
+        r = c.post("/api/dome/v1/truth", json={"scene": "can", "request": REQ})
+        assert r.status_code == 404 and "only on the simulated dome" in r.json()["detail"], r.text
+        assert "hardware" in r.json()["detail"]
+        assert c.get("/api/dome/healthz").status_code == 404
+        config = c.get("/api/config").json()
+        assert config["truth_available"] is False and "dome" not in config["backends"]
+        assert "dome" not in c.get("/healthz").json()["backends"]
+    with TestClient(create_app(GatewaySettings(mode="sim", token=None, dome_url=None))) as c:
+        r = c.post("/api/dome/v1/truth", json={"scene": "can", "request": REQ})
+        assert r.status_code == 503 and "not configured" in r.json()["detail"]
+        assert c.get("/api/config").json()["truth_available"] is False
+        assert "dome" not in c.get("/healthz").json()["backends"]  # watched only where configured
 
 
 def test_truth_with_alpha_is_rgba_with_the_object_coverage(stack):
     auth = {"Authorization": f"Bearer {stack.token}"}
-    plain = Image.open(io.BytesIO(httpx.post(f"{stack.web}/api/truth", json={"scene": "can", "request": REQ},
-                                             timeout=60, headers=auth).content))
-    r = httpx.post(f"{stack.web}/api/truth?alpha=true", json={"scene": "can", "request": REQ}, timeout=60, headers=auth)
+    plain = Image.open(io.BytesIO(httpx.post(f"{stack.web}/api/dome/v1/truth",
+                                             json={"scene": "can", "request": REQ}, timeout=60,
+                                             headers=auth).content))
+    r = httpx.post(f"{stack.web}/api/dome/v1/truth?alpha=true", json={"scene": "can", "request": REQ}, timeout=60,
+                   headers=auth)
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     rgba = Image.open(io.BytesIO(r.content))
     assert plain.mode == "RGB" and rgba.mode == "RGBA"  # RGB stays the default

@@ -11,6 +11,7 @@ import jsonschema
 import pytest
 from fastapi.testclient import TestClient
 
+from lightdome.models.dome import DomeHealth
 from lightdome.models.jobs import JobList, JobStatus
 from lightdome.models.plan import PlanEstimate
 from lightdome.models.session import MeasuredPose, RigHealth, ServoInfo, SessionInfo
@@ -19,7 +20,7 @@ from lightdome.render.quality import QualityPictures
 from lightdome.render.service import Health, ObjectDetail, ObjectList
 from tests.web import real_apis, standins
 
-PREFIXES = {"/rig": "rig", "/jobs": "jobs", "/render": "render"}
+PREFIXES = {"/rig": "rig", "/jobs": "jobs", "/render": "render", "/dome": "dome"}
 
 
 def standin_routes() -> list[tuple[str, str, str]]:
@@ -114,6 +115,7 @@ def test_standin_answers_have_the_real_shapes(client, tmp_path):
     call("render", "GET", "/healthz", Health)
     call("render", "GET", "/v1/objects", ObjectList)
     call("render", "GET", "/v1/objects/obj", ObjectDetail)
+    call("dome", "GET", "/healthz", DomeHealth)
     pics = call("render", "GET", "/v1/objects/obj/quality", QualityPictures)
     assert {"residual_histogram", "rank_per_patch", "patch_layout", "coverage"} <= set(pics)
     assert call("render", "POST", "/v1/objects/obj/rename", ObjectChange, json={"name": "obj2"}) == \

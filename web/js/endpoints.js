@@ -3,7 +3,7 @@
 //
 // Each entry's comment starts with the HTTP method(s) the pages use; a parameter with a fixed set of
 // values says so ("a: pause|resume|abort"). tests/web/test_endpoints.py reads this file and checks every
-// path and method against the real services' OpenAPI (rig, job API, render service, gateway).
+// path and method against the real services' OpenAPI (rig, job API, render service, simulated dome, gateway).
 
 export const RIG = {
   status: "/v1/status",              // GET ?since=&wait=: StatusResponse
@@ -42,13 +42,17 @@ export const RENDER = {
   quality: (id) => `/v1/objects/${encodeURIComponent(id)}/quality`, // GET: data of the quality pictures (QualityPictures)
 };
 
+// The simulated dome (proxied in simulated mode only; the gateway answers 404 on hardware).
+export const DOME = {
+  truth: "/v1/truth",                // POST {scene, request} (token): ground truth PNG; ?alpha=true: RGBA (alpha = object)
+};
+
 // The gateway's own endpoints (not proxied): call("", GATEWAY.config).
 export const GATEWAY = {
   health: "/healthz",                // GET: every backend's state
   config: "/api/config",             // GET: mode, scene, token_required, backends
   authCheck: "/api/auth/check",      // GET with the bearer token: 200 or 401
   process: "/api/process",           // POST {session, object?, params?}: a job for a finished session
-  truth: "/api/truth",               // POST {scene, request}; ?alpha=true: RGBA PNG (alpha = object)
 };
 
 // Response header of a render: angles from the request's camera and lamps to the captured directions.

@@ -6,6 +6,7 @@ MODELS: dict[str, str] = {
     "DomeFrameMeta": "lightdome.sim.dome_world:FrameMeta",
     "DomeWorldStatus": "lightdome.sim.dome_world:WorldStatus",
     "DomeCameraFaults": "lightdome.sim.dome_world:CameraFaults",
+    "TruthRequest": "lightdome.sim.dome_truth:TruthRequest",
     "ServoEmulatorControl": "lightdome.sim.servos.control:ControlRequest",
 }
 APPS: dict[str, str] = {"sim-dome": "lightdome.sim.dome:create_app"}

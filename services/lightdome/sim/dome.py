@@ -41,6 +41,11 @@ Endpoints (token = ``Authorization: Bearer`` when the dome has a token):
 ``DELETE /v1/faults``                  token  clear camera faults
 ``POST /v1/scanner/scan``              token  the scan PLY (``application/octet-stream``)
 ``GET  /v1/scanner/truth``                    the scanner's true transform, for scoring
+``POST /v1/truth``                     token  ``{scene?, request: RenderRequest}``: the simulator's exact
+                                              PNG (``lightdome sim truth`` in a subprocess, one at a time:
+                                              503 + ``Retry-After`` meanwhile); ``?alpha=true`` RGBA;
+                                              ``scene`` a built-in name, never a path
+                                              (:mod:`lightdome.sim.dome_truth`)
 =====================================  =====  ===========================================================
 """
 
@@ -63,6 +68,7 @@ from lightdome.common.settings import KEEP_ALIVE_S
 from lightdome.models.api import document_errors, error_responses
 from lightdome.models.dome import CameraInfo, DomeHealth, ExposureState, ScanTruth, TimeScaleRequest
 from lightdome.models.rig_config import RigConfig
+from lightdome.sim.dome_truth import TruthRequest, add_truth_route
 from lightdome.sim.dome_world import (
     AXIS_NAMES,
     MAX_PENDING_READOUTS,
@@ -77,7 +83,7 @@ from lightdome.sim.dome_world import (
 )
 
 # the world and its settings live in lightdome.sim.dome_world; these are imported from here too (tests)
-__all__ = ["MAX_PENDING_READOUTS", "DomeSettings", "DomeWorld", "create_app", "run_dome"]
+__all__ = ["MAX_PENDING_READOUTS", "DomeSettings", "DomeWorld", "TruthRequest", "create_app", "run_dome"]
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +144,8 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
         return state["world"]
 
     app.state.get_world = get_world
-    instrument(app, "dome").register(_WorldCollector(lambda: state["world"]))
+    registry = instrument(app, "dome")
+    registry.register(_WorldCollector(lambda: state["world"]))
 
     @app.get("/healthz", tags=["health"], response_model=DomeHealth)
     def healthz() -> DomeHealth:
@@ -262,6 +269,8 @@ def create_app(settings: DomeSettings | None = None, world: DomeWorld | None = N
     @app.get("/v1/scanner/truth", tags=["scanner"], response_model=ScanTruth)
     def scan_truth() -> ScanTruth:
         return ScanTruth.model_validate(get_world().scan()[1])
+
+    add_truth_route(app, settings, auth, registry)  # POST /v1/truth: ground truth for the dashboard
 
     return app
 

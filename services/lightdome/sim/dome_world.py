@@ -10,6 +10,9 @@
 from __future__ import annotations
 
 import collections
+import os
+import shlex
+import sys
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -40,6 +43,10 @@ class DomeSettings(ServiceSettings):
     renderer: Literal["raycast", "mitsuba"] = Field(
         "raycast", description="the camera's renderer: the Open3D ray caster or Mitsuba 3 "
                                "(lightdome.sim.mitsuba_truth)")
+    truth_command: list[str] = Field(default_factory=lambda: shlex.split(os.environ.get(
+        "LIGHTDOME_TRUTH_COMMAND", "")) or [sys.executable, "-m", "lightdome", "sim", "truth"],
+        description="argv prefix of the ground-truth renderer of POST /v1/truth (env LIGHTDOME_TRUTH_COMMAND)")
+    truth_timeout_s: float = Field(120.0, gt=0, description="longest a POST /v1/truth render may take")
 
 
 class CameraFaults(BaseModel):

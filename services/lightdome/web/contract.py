@@ -1,7 +1,6 @@
 """Boundary contracts of this package, for ``lightdome schemas``: name -> "module:attribute"."""
 
 MODELS: dict[str, str] = {
-    "TruthRequest": "lightdome.web.truth:TruthRequest",
     "ProcessRequest": "lightdome.web.process:ProcessRequest",
     "GatewayHealth": "lightdome.web.gateway:GatewayHealth",
     "GatewayConfig": "lightdome.web.gateway:GatewayConfig",

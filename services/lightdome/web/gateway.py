@@ -1,15 +1,14 @@
 """The web gateway: one origin for the dashboard and every backend.
 
 ``/api/rig/*``, ``/api/jobs/*`` and ``/api/render/*`` are reverse-proxied to the rig service, the job API
-and the render service (:mod:`lightdome.web.proxy`: streaming, hop-by-hop headers, retries, the JSON
-errors 502/503/504 that say which service and why). The browser only ever talks to this origin, so no CORS
-is needed.
+and the render service, and in simulated mode ``/api/dome/*`` to the simulated dome (its ground truth,
+``POST /api/dome/v1/truth``; 404 in hardware mode) (:mod:`lightdome.web.proxy`: streaming, hop-by-hop
+headers, retries, the JSON errors 502/503/504 that say which service and why). The browser only ever talks
+to this origin, so no CORS is needed.
 
 Besides the proxy: ``/healthz`` (this gateway plus every backend's ``/healthz``), ``/metrics``
 (Prometheus), ``/api/config`` (what the dashboard needs to know), ``/api/auth/check`` (is this token
-right?), ``POST /api/process``
-(:mod:`lightdome.web.process`) and, in simulated mode, ``POST /api/truth`` (:mod:`lightdome.web.truth`).
-Everything else is the dashboard's static files from ``web/``. This module builds the app
+right?) and ``POST /api/process`` (:mod:`lightdome.web.process`). Everything else is the dashboard's static files from ``web/``. This module builds the app
 (:func:`create_app`) and holds the health, config and auth routes and the static files.
 """
 
@@ -35,7 +34,6 @@ from lightdome.models.gateway import AuthCheck
 from lightdome.web.process import ProcessRequest, add_process_route, job_request_for  # noqa: F401
 from lightdome.web.proxy import GatewayMetrics, add_proxy_routes, make_client
 from lightdome.web.settings import GatewaySettings
-from lightdome.web.truth import TruthRequest, add_truth_route, truth_scenes  # noqa: F401
 
 log = logging.getLogger("lightdome.web")
 
@@ -62,7 +60,7 @@ class GatewayConfig(BaseModel):
     scene: str | None
     token_required: bool
     backends: dict[str, bool] = Field(..., description="backend name -> configured")
-    truth_available: bool
+    truth_available: bool = Field(..., description="simulated mode with a dome: POST /api/dome/v1/truth")
 
 
 def create_app(settings: GatewaySettings | None = None) -> FastAPI:
@@ -109,8 +107,8 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         """This gateway is up; with every backend's health. ``?require=all``: 503 unless all are ok."""
         client: httpx.AsyncClient = request.app.state.client
         urls = settings.backend_urls()
-        if settings.mode == "sim" and settings.dome_url:  # the simulated dome: not proxied, but watched
-            urls["dome"] = settings.dome_url
+        if urls.get("dome", "") is None:  # the simulated dome is watched only where it is configured
+            del urls["dome"]
         results = await asyncio.gather(*(_probe(client, n, u) for n, u in urls.items()))
         backends = dict(zip(urls, results, strict=True))
         ok = all(b.ok for b in backends.values())
@@ -119,7 +117,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         return JSONResponse(body.model_dump(), status_code=code)
 
     mount_metrics(app, metrics.registry,
-                  "Prometheus text format: proxied requests, upstream errors and latency, truth renders.")
+                  "Prometheus text format: proxied requests, upstream errors and latency, render times.")
 
     @app.get("/api/config", response_model=GatewayConfig, tags=["dashboard"])
     async def config():
@@ -127,7 +125,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         return GatewayConfig(mode=settings.mode, scene=settings.scene,
                              token_required=settings.token is not None,
                              backends={k: v is not None for k, v in settings.backend_urls().items()},
-                             truth_available=settings.mode == "sim")
+                             truth_available=settings.mode == "sim" and settings.dome_url is not None)
 
     def _check_token(request: Request) -> None:
         """HTTPException 401 unless the bearer token is right (or none is needed)."""
@@ -146,8 +144,7 @@ def create_app(settings: GatewaySettings | None = None) -> FastAPI:
         _check_token(request)
         return {"ok": True, "token_required": settings.token is not None}
 
-    # ----------------------------------------------------------------- ground truth, capture -> job
-    add_truth_route(app, settings, metrics)
+    # ----------------------------------------------------------------- capture -> job
     add_process_route(app, settings, _check_token)
 
     # ----------------------------------------------------------------- the reverse proxy

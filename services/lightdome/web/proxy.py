@@ -1,4 +1,5 @@
-"""The gateway's reverse proxy: ``/api/{rig,jobs,render}/*`` forwarded with httpx to the backends.
+"""The gateway's reverse proxy: ``/api/{rig,jobs,render}/*`` (and ``/api/dome/*`` in simulated mode)
+forwarded with httpx to the backends.
 
 Responses (SSE streams included) are streamed through unbuffered; hop-by-hop headers (RFC 9110 §7.6.1)
 are dropped both ways, every other header reaches the page. A kept-alive connection that the backend
@@ -21,7 +22,7 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from starlette.background import BackgroundTask
 
-from lightdome.web.settings import BACKENDS, GatewaySettings
+from lightdome.web.settings import BACKENDS, SIM_ONLY_BACKENDS, GatewaySettings
 
 log = logging.getLogger("lightdome.web")
 
@@ -47,8 +48,6 @@ class GatewayMetrics:
                                         "render requests (POST /api/render/v1/objects/{id}/renders) to the "
                                         "image's headers", ["status"], registry=self.registry,
                                         buckets=(0.05, 0.1, 0.25, 0.5, 1, 2, 5, 10, 30))
-        self.truth_seconds = Histogram("lightdome_gateway_truth_seconds", "ground-truth render time",
-                                       registry=self.registry)
 
 
 def error(status_code: int, detail: str, backend: str | None = None) -> JSONResponse:
@@ -78,9 +77,13 @@ def add_proxy_routes(app: FastAPI, settings: GatewaySettings, metrics: GatewayMe
                    methods=["GET", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "HEAD"],
                    tags=["proxy"], include_in_schema=False)
     async def proxy(backend: str, path: str, request: Request):
+        urls = settings.backend_urls()
+        if backend in SIM_ONLY_BACKENDS and backend not in urls:
+            return error(404, f"the {backend} service exists only on the simulated dome (gateway mode is "
+                              f"{settings.mode}): no /api/{backend}/ here", backend)
         if backend not in BACKENDS:
-            return error(404, f"unknown service {backend!r}; the gateway fronts {', '.join(BACKENDS)}")
-        base = settings.backend_urls()[backend]
+            return error(404, f"unknown service {backend!r}; the gateway fronts {', '.join(urls)}")
+        base = urls[backend]
         if base is None:
             metrics.upstream_errors.labels(backend, "not_configured").inc()
             return error(503, f"the {backend} service is not configured on this gateway", backend)
@@ -155,4 +158,4 @@ def add_proxy_routes(app: FastAPI, settings: GatewaySettings, metrics: GatewayMe
     @app.api_route("/api/{rest:path}", methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
                    include_in_schema=False)
     async def api_not_found(rest: str):
-        return error(404, f"no such API path /api/{rest}; services: {', '.join(BACKENDS)}")
+        return error(404, f"no such API path /api/{rest}; services: {', '.join(settings.backend_urls())}")

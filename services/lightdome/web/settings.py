@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import os
-import shlex
-import sys
 from importlib import resources
 from pathlib import Path
 
@@ -21,8 +19,10 @@ def dashboard_dir() -> Path:
     return Path(str(resources.files("lightdome.web").joinpath("dashboard")))
 
 
-# Backends the gateway fronts: /api/<name>/<path> -> <url>/<path>.
-BACKENDS = ("rig", "jobs", "render")
+# Backends the gateway fronts: /api/<name>/<path> -> <url>/<path>; the simulated dome in simulated mode only
+# (its ground truth for the dashboard, POST /api/dome/v1/truth).
+BACKENDS = ("rig", "jobs", "render", "dome")
+SIM_ONLY_BACKENDS = ("dome",)
 
 
 def _env_url(name: str) -> str | None:
@@ -44,19 +44,15 @@ class GatewaySettings(ServiceSettings):
     mode: str = Field(default_factory=lambda: os.environ.get("LIGHTDOME_MODE", "sim"),
                       description="'sim' (simulated dome: ground truth is offered) or 'hardware'")
     scene: str | None = Field(default_factory=lambda: os.environ.get("LIGHTDOME_SCENE") or None,
-                              description="scene of the simulated dome, the default for /api/truth")
+                              description="scene of the simulated dome (the dashboard shows it)")
     dome_url: str | None = Field(default_factory=lambda: _env_url("dome"),
-                                 description="simulated dome base URL (env LIGHTDOME_DOME_URL): the scan's "
-                                             "true transform is handed to jobs for scoring the alignment")
+                                 description="simulated dome base URL (env LIGHTDOME_DOME_URL): proxied as "
+                                             "/api/dome/ in simulated mode (ground truth), and watched")
     captures_dir: Path | None = Field(None, description="where the rig writes capture stores (for /api/process)")
     objects_dir: Path | None = Field(None, description="where processing jobs write BTF stores (for /api/process)")
     connect_timeout_s: float = Field(3.0, gt=0)
     read_timeout_s: float = Field(120.0, gt=0, description="for ordinary requests; SSE streams have none")
     health_timeout_s: float = Field(2.0, gt=0)
-    truth_timeout_s: float = Field(120.0, gt=0)
-    truth_command: list[str] = Field(default_factory=lambda: shlex.split(os.environ.get(
-        "LIGHTDOME_TRUTH_COMMAND", "")) or [sys.executable, "-m", "lightdome", "sim", "truth"],
-                                     description="argv prefix of the ground-truth renderer")
 
     @field_validator("rig_url", "jobs_url", "render_url", "dome_url")
     @classmethod
@@ -75,4 +71,9 @@ class GatewaySettings(ServiceSettings):
         return v
 
     def backend_urls(self) -> dict[str, str | None]:
-        return {"rig": self.rig_url, "jobs": self.jobs_url, "render": self.render_url}
+        """Backend name -> base URL (None: not configured) of every backend this gateway fronts: the
+        simulated dome only in simulated mode."""
+        urls = {"rig": self.rig_url, "jobs": self.jobs_url, "render": self.render_url}
+        if self.mode == "sim":
+            urls["dome"] = self.dome_url
+        return urls

@@ -7,7 +7,7 @@
 // SSIM over the object's box first, whole-frame PSNR as a secondary figure. The render service's
 // X-Lightdome-Coverage header says whether the camera or a lamp lies outside the captured directions.
 import { ApiError, call, fmtNum, h, showError } from "../api.js";
-import { COVERAGE_HEADER, GATEWAY, RENDER, api } from "../endpoints.js";
+import { COVERAGE_HEADER, DOME, RENDER, api } from "../endpoints.js";
 import { drawDifference, scores } from "../metrics.js";
 import { decodePng } from "../png.js";
 import { objectId } from "./objects.js";
@@ -281,7 +281,7 @@ export function mount(main, ctx, args) {
       showError(e, status);
     });
   const truthQ = new Coalescer(
-    (req) => fetchPng(`${GATEWAY.truth}?alpha=true`, { scene: sceneOf(objSel.value), request: req }),
+    (req) => fetchPng(api("dome", `${DOME.truth}?alpha=true`), { scene: sceneOf(objSel.value), request: req }),
     ({ blob, png }, req) => {
       truthPng = png; truthReq = req; truthImg.src = URL.createObjectURL(blob); updateDiff();
     },
