@@ -55,3 +55,38 @@ def test_noise_is_seeded_and_bounded(tmp_path):
     assert 0.5 < np.std(diff) < 6.0  # read + shot noise, a few 8-bit levels
     truth = TruthRenderer(scene).render_pose(*POSES[1]).linear
     assert abs(np.mean(a.image(1) - np.clip(truth, 0, 255))) < 0.5
+
+
+def test_the_synthetic_capture_is_the_truth_renderers_own(tmp_path):
+    """lightdome.sim.synthetic renders through the one simulator: its capture is a direct capture of a scene
+    (the blob as a mesh shape, no platform) whose truth renderer gives back its true masks at the measured
+    poses, its plates are the backdrop, and a host without the scene's files has no truth to score by."""
+    import json
+
+    from lightdome.sim.scoring import SimTruth, missing_scene_files
+    from lightdome.sim.synthetic import default_poses, write_synthetic
+    from lightdome.sim.truth import LABEL_OBJECT
+
+    poses = default_poses(4)
+    r = write_synthetic(tmp_path / "blob", poses=poses, width=64, height=48)
+    cap = CaptureStore.open(r["capture"], mode="r")
+    a = cap.attrs
+    assert a["simulation"]["generator"] == "lightdome.sim.synthetic"
+    assert a["simulation"]["renderer_kind"] == "raycast"
+    assert a["platform"] is None and a["scene_name"] == "synthetic-blob"
+    scene = Scene.model_validate(a["scene"])
+    assert scene.shape.kind == "mesh" and not scene.platform.enabled and missing_scene_files(scene) == []
+    assert np.allclose(cap.commanded_poses(), poses) and np.abs(cap.measured_poses() - poses).max() < 0.5
+    masks = np.load(r["true_masks"])
+    assert masks.shape == (4, 48, 64) and 0.05 < masks.mean() < 0.5
+    ren = TruthRenderer(scene)
+    for i, p in enumerate(cap.measured_poses()):
+        assert np.array_equal(ren.render_pose(*p).labels == LABEL_OBJECT, masks[i])
+    plate = cap.background(0).astype(float)
+    assert np.abs(plate.mean(axis=(0, 1)) - 255 * np.asarray(scene.backdrop)).max() < 1.0
+    truth = json.loads(open(r["truth"]).read())
+    assert truth["scene"] == "synthetic-blob" and np.asarray(truth["object_from_scan"]).shape == (4, 4)
+    # the scene's mesh and textures live beside the store: elsewhere there is no truth, not an error
+    (tmp_path / "blob" / "object.ply").unlink()
+    assert SimTruth().object_mesh(a) is None
+    assert SimTruth().object_masks("s3://elsewhere/capture.zarr", a, cap.measured_poses(), np.arange(4)) is None

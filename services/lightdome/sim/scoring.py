@@ -22,10 +22,33 @@ TRUE_MASKS_FILE = "true_masks.npy"  # beside a lightdome.sim.synthetic capture s
 _MASK_CACHE = 4  # captures whose truth masks are kept (the silhouette and carve stages score the same frames)
 
 
+def missing_scene_files(scene: Scene) -> list[str]:
+    """The files ``scene`` refers to (a ``mesh`` shape's, image textures') that are not on this host."""
+    base = Path(scene.base_dir) if scene.base_dir else None
+
+    def absent(path: str) -> bool:
+        p = Path(path)
+        if not p.is_absolute() and base is not None:
+            p = base / p
+        return not p.is_file()
+
+    out = []
+    if scene.shape.kind == "mesh" and scene.shape.path and absent(scene.shape.path):
+        out.append(scene.shape.path)
+    for m in scene.materials:
+        maps = [m.albedo, m.specular.shininess, m.height.map]
+        for t in maps:
+            if t is not None and t.source != "constant" and not t.source.startswith("skimage:") \
+                    and absent(t.source):
+                out.append(t.source)
+    return out
+
+
 class SimTruth:
     """Truth of the simulator's scenes (:mod:`lightdome.sim.scenes`) and of its captures: those of the
     simulated dome and :mod:`~lightdome.sim.direct_capture` (the scene in the capture's attributes) and those
-    of :mod:`~lightdome.sim.synthetic` (``true_masks.npy`` beside the store)."""
+    of :mod:`~lightdome.sim.synthetic` (``true_masks.npy`` beside the store, and the scene). A scene whose
+    files (a mesh, image textures) are not on this host gives no true masks and no true surface."""
 
     def __init__(self) -> None:
         self._masks: OrderedDict[str, np.ndarray] = OrderedDict()
@@ -67,11 +90,17 @@ class SimTruth:
         from lightdome.sim.truth import LABEL_OBJECT, renderer_for
 
         try:
-            renderer = renderer_for(Scene.model_validate(scene))
+            sc = Scene.model_validate(scene)
         except ValidationError as exc:  # a scene of another simulator version: no truth, no score
             log.warning("capture %s: its scene does not load (%s): no true masks", capture_url,
                         exc.errors()[0].get("msg", exc))
             return None
+        missing = missing_scene_files(sc)
+        if missing:  # a scene made on another host (its mesh, its textures): no truth here
+            log.warning("capture %s: its scene's files are not on this host (%s): no true masks", capture_url,
+                        ", ".join(missing))
+            return None
+        renderer = renderer_for(sc)
         masks = np.stack([renderer.render_pose(*poses[i]).labels == LABEL_OBJECT for i in frames])
         self._masks[key] = masks
         while len(self._masks) > _MASK_CACHE:
@@ -86,7 +115,9 @@ class SimTruth:
 
         try:
             sc = Scene.model_validate(scene)
-        except ValidationError:  # not a scene of the truth renderer (a synthetic capture's, another version's)
+        except ValidationError:  # not a scene of the truth renderer (another version's)
+            return None
+        if missing_scene_files(sc):  # a scene made on another host: no true surface here
             return None
         m = build_object_mesh(sc)
         return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64)

@@ -1,16 +1,18 @@
 """A tiny simulated capture for the pipeline's stage tests and benchmarks (``write_synthetic``).
 
-A textured, shiny object (an asymmetric "blob" or a "can") on the dome, rendered by plain ray casting
-(Open3D) with a Phong-plus-rim material (so Phong cannot explain it exactly), cast shadows, noise and
-background plates, without a platform; plus a range scan of the object in the scanner's frame with the
-true transform beside the PLY (``scan.truth.json``, as ``lightdome sim scan`` writes it) and the true
-masks beside the store (``true_masks.npy``, read by :class:`lightdome.sim.scoring.SimTruth`). The capture
-is written with :class:`lightdome.stores.capture.CaptureStore`, following docs/stores.md.
+A textured, shiny object (an asymmetric "blob" or a "can") on the dome without a platform, rendered by
+the one simulator: the object is a :class:`~lightdome.models.scene.Scene` (the blob as a ``mesh`` shape,
+its mesh written beside the store; the can as a ``cylinder``) with a procedural stripes-and-checks albedo,
+a shininess map, an anisotropic specular lobe and a sheen at grazing angles (so Phong cannot explain it
+exactly), and :func:`lightdome.sim.direct_capture.write_capture` renders every frame and background plate
+with :mod:`lightdome.sim.truth` (cast shadows, sensor noise, one ray per pixel). Plus a range scan of the
+object in the scanner's frame with the true transform beside the PLY (``scan.truth.json``, as ``lightdome
+sim scan`` writes it) and the true masks beside the store (``true_masks.npy``, read by
+:class:`lightdome.sim.scoring.SimTruth`). The scene is written beside the store too (``scene.json``), so
+``lightdome sim truth`` can render it.
 
-It is kept beside :mod:`lightdome.sim.direct_capture` (the simulated world's own capture) because the
-pipeline's stage tests and ``bench_pipeline``'s fallback are calibrated on it: an asymmetric shape whose
-rotation the geometry alone fixes, no platform, 16 frames rendered in well under a second, against the
-truth renderer's textured, embossed, super-sampled scenes.
+The stage tests are calibrated on it: an asymmetric shape whose rotation the geometry alone fixes, no
+platform, 16 frames at 160 × 120 rendered in well under a few seconds.
 """
 
 from __future__ import annotations
@@ -19,11 +21,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-
-from lightdome.core.camera import PinholeCamera
-from lightdome.core.conventions import lamp_position, object_rotation
-from lightdome.stores.capture import CaptureStore
-from lightdome.stores.raycast import raycast_scene
 
 
 def blob_mesh(radius: float = 30.0, n_lat: int = 24, n_lon: int = 48):
@@ -74,64 +71,6 @@ def can_mesh(radius: float = 33.0, height: float = 120.0, n_lon: int = 96, n_h: 
     return v.astype(np.float64), np.asarray(faces, dtype=np.int32)
 
 
-def _material(points: np.ndarray):
-    """kd (N,3), ks (N,) and exponent of the object's "handmade paper": stripes and checks, shinier bands."""
-    az = np.arctan2(points[:, 0], points[:, 2])
-    y = points[:, 1]
-    stripe = 0.5 + 0.5 * np.sign(np.sin(az * 6 + 0.02 * y))
-    check = 0.5 + 0.5 * np.sign(np.sin(y * 0.25))
-    kd = np.stack([60 + 110 * stripe, 50 + 80 * check, 120 - 60 * stripe * check], -1)
-    ks = 40 + 50 * check
-    return kd, ks, 24.0
-
-
-def render_views(vertices, faces, camera: PinholeCamera, poses: np.ndarray, *, lamp_distance: float,
-                 lamp_intensity: float = 1.0, background: np.ndarray, noise: float = 1.0, seed: int = 0):
-    """Images (N,H,W,3) uint8 and true masks (N,H,W) of the object under poses (N,4) α β γ λ (deg)."""
-    import open3d as o3d
-
-    scene = raycast_scene(vertices, faces)
-    origin, dirs = camera.pixel_rays()
-    H, W = camera.height, camera.width
-    rng = np.random.default_rng(seed)
-    images, masks = [], []
-    for a, b, g, lam in poses:
-        R = object_rotation(a, b, g)
-        o_obj = R.T @ origin
-        d_obj = dirs.reshape(-1, 3) @ R  # R.T @ d per row
-        rays = np.hstack([np.broadcast_to(o_obj, d_obj.shape), d_obj]).astype(np.float32)
-        hit = scene.cast_rays(o3d.core.Tensor(rays))
-        t = hit["t_hit"].numpy()
-        mask = np.isfinite(t)
-        n = hit["primitive_normals"].numpy()
-        pts = o_obj + d_obj * np.where(mask, t, 0)[:, None]
-        L = R.T @ lamp_position(lam, lamp_distance)
-        to_l = L - pts
-        dist = np.linalg.norm(to_l, axis=1, keepdims=True)
-        ldir = to_l / np.maximum(dist, 1e-9)
-        vdir = -d_obj
-        nl = np.sum(n * ldir, 1)
-        nv = np.sum(n * vdir, 1)
-        refl = 2 * nl[:, None] * n - ldir
-        rv = np.clip(np.sum(refl * vdir, 1), 0, 1)
-        # cast shadows: a ray towards the lamp
-        srays = np.hstack([pts + n * 0.05, ldir]).astype(np.float32)
-        sh = scene.cast_rays(o3d.core.Tensor(srays[mask]))["t_hit"].numpy()
-        lit = np.ones(len(pts), bool)
-        lit[mask] = ~np.isfinite(sh)
-        kd, ks, pexp = _material(pts)
-        falloff = (lamp_distance / dist[:, 0]) ** 2 * lamp_intensity
-        rim = 25.0 * (1 - np.clip(nv, 0, 1)) ** 3  # a non-Phong term
-        col = (kd * np.clip(nl, 0, None)[:, None] + (ks * rv ** pexp)[:, None]) * falloff[:, None]
-        col = col * lit[:, None] + 8.0 + rim[:, None]
-        img = background.reshape(-1, 3).astype(np.float64).copy()
-        img[mask] = col[mask]
-        img += rng.normal(0, noise, img.shape)
-        images.append(np.clip(np.round(img), 0, 255).astype(np.uint8).reshape(H, W, 3))
-        masks.append(mask.reshape(H, W))
-    return np.stack(images), np.stack(masks)
-
-
 def default_poses(n: int = 16, lambdas=(0.0, 40.0), betas=(-25.0, 25.0)) -> np.ndarray:
     """α around the circle × β × λ: ``n`` poses (α, β, γ, λ) in degrees."""
     per = max(n // (len(lambdas) * len(betas)), 1)
@@ -150,51 +89,113 @@ def paper72_poses() -> np.ndarray:
     return np.asarray(out, dtype=np.float64)
 
 
+CHECK_PERIOD_MM = 25.0  # the checks' period along the object's height (Y)
+N_STRIPES = 6  # stripe periods around the object
+
+
+def _pattern_maps(height_mm: float, size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """The "handmade paper" as texture images (row 0 = top, v = 1): RGB albedo in [0, 1] (stripes around,
+    checks along the height) and a gray shininess map (the checks are shinier)."""
+    u = (np.arange(size) + 0.5) / size
+    v = 1.0 - (np.arange(size) + 0.5) / size
+    U, V = np.meshgrid(u, v)
+    y = V * height_mm
+    stripe = 0.5 + 0.5 * np.sign(np.sin(2 * np.pi * N_STRIPES * U + 0.02 * y))
+    check = 0.5 + 0.5 * np.sign(np.sin(2 * np.pi * y / CHECK_PERIOD_MM))
+    albedo = np.stack([60 + 110 * stripe, 50 + 80 * check, 120 - 60 * stripe * check], -1) / 255.0
+    shininess = (40 + 50 * check) / 90.0
+    return albedo, shininess
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    import cv2
+
+    a = np.clip(np.rint(np.asarray(img) * 255.0), 0, 255).astype(np.uint8)
+    cv2.imwrite(str(path), a[..., ::-1] if a.ndim == 3 else a)
+
+
+def synthetic_scene(out_dir: str | Path, *, shape: str = "blob", width: int = 160, height: int = 120,
+                    fov_deg: float = 20.0, distance: float = 400.0, lamp_distance: float = 500.0,
+                    seed: int = 0, name: str | None = None) -> dict:
+    """The scene of a synthetic capture (a dict for :func:`lightdome.sim.scenes.load_scene`), writing the
+    files it refers to under ``out_dir``: the blob's mesh (``object.ply``, centred on its bounding box, so
+    the file's frame is the object frame) and the texture maps (``albedo.png``, ``shininess.png``)."""
+    import open3d as o3d
+
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    if shape == "blob":
+        verts, faces = blob_mesh()
+        lo, hi = verts.min(axis=0), verts.max(axis=0)
+        verts = verts - 0.5 * (lo + hi)
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts), o3d.utility.Vector3iVector(faces))
+        o3d.io.write_triangle_mesh(str(out / "object.ply"), mesh)
+        spec = {"kind": "mesh", "path": str(out / "object.ply")}
+        obj_height = float(hi[1] - lo[1])
+    elif shape == "can":
+        spec = {"kind": "cylinder", "radius": 33.0, "height": 120.0, "segments": 96}
+        obj_height = 120.0
+    else:
+        raise ValueError(f"unknown synthetic shape {shape!r}: 'blob' or 'can'")
+    albedo, shininess = _pattern_maps(obj_height)
+    _write_png(out / "albedo.png", albedo)
+    _write_png(out / "shininess.png", shininess)
+    return {
+        "name": name or f"synthetic-{shape}",
+        "description": f"lightdome.sim.synthetic: the {shape} in shiny striped-and-checked paper, no platform",
+        "shape": spec,
+        "materials": [{
+            "name": "synthetic-paper",
+            "albedo": {"source": str(out / "albedo.png"), "resolution": 256},
+            # anisotropic Ashikhmin–Shirley lobe, shinier on the checks, and a sheen at grazing angles
+            # (what the former Phong-plus-rim material's rim term stood for): not a Phong surface
+            "specular": {"strength": 0.08, "exponent_u": 60.0, "exponent_v": 30.0,
+                         "shininess": {"source": str(out / "shininess.png"), "gray": True, "resolution": 256},
+                         "min_shininess": 0.0},
+            "sheen": {"strength": 0.25, "roughness": 0.4},
+        }],
+        "platform": {"enabled": False},
+        "backdrop": [0.26, 0.29, 0.39],
+        "camera": {"width": width, "height": height, "fov_deg": fov_deg, "distance_mm": distance,
+                   "exposure_ms": 10.0, "reference_exposure_ms": 10.0, "read_noise": 1.0, "shot_noise": 0.0,
+                   "seed": seed},
+        "lamp": {"distance_mm": lamp_distance, "intensity": 1.0, "falloff": "inverse_square"},
+        "base_dir": str(out),
+    }
+
+
 def write_synthetic(out_dir: str | Path, *, shape: str = "blob", poses: np.ndarray | None = None,
                     width: int = 160, height: int = 120, fov_deg: float = 20.0, distance: float = 400.0,
                     lamp_distance: float = 500.0, scan_transform: np.ndarray | None = None,
                     scan_noise: float = 0.05, seed: int = 0, scene_name: str | None = None) -> dict:
-    """Write ``capture.zarr``, ``scan.ply`` and ``scan.truth.json`` under ``out_dir``; returns their paths."""
+    """Write ``capture.zarr``, ``scan.ply`` and ``scan.truth.json`` under ``out_dir`` (and the scene,
+    ``scene.json``, with its mesh and textures); returns their paths."""
     import open3d as o3d
+
+    from lightdome.models.scene import Scene
+    from lightdome.sim.direct_capture import write_capture
+    from lightdome.sim.shapes import build_object_mesh
+    from lightdome.stores.capture import CaptureStore
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    verts, faces = (blob_mesh() if shape == "blob" else can_mesh())
     poses = default_poses() if poses is None else np.asarray(poses, float)
-    cam = PinholeCamera.dome(distance, width, height, fov_deg)
-    yy = np.linspace(0, 1, height)[:, None, None]
-    xx = np.linspace(0, 1, width)[None, :, None]
+    scene = Scene.model_validate(synthetic_scene(out, shape=shape, width=width, height=height,
+                                                 fov_deg=fov_deg, distance=distance,
+                                                 lamp_distance=lamp_distance, seed=seed, name=scene_name))
+    (out / "scene.json").write_text(scene.model_dump_json(indent=1))
+    name = scene.name
     lambdas = sorted({float(x) for x in poses[:, 3]})
-    plates = [np.clip(40 + 30 * yy + 20 * xx + 0.1 * lam + np.zeros((1, 1, 3)) + [0, 10, 35], 0, 255)
-              .astype(np.uint8) for lam in lambdas]
-    imgs = []
-    for lam, plate in zip(lambdas, plates, strict=True):
-        sel = poses[:, 3] == lam
-        im, mk = render_views(verts, faces, cam, poses[sel], lamp_distance=lamp_distance,
-                              background=plate, seed=seed + int(lam))
-        imgs.append((np.flatnonzero(sel), im, mk))
-    N = len(poses)
-    images = np.zeros((N, height, width, 3), np.uint8)
-    true_masks = np.zeros((N, height, width), bool)
-    for idx, im, mk in imgs:
-        images[idx] = im
-        true_masks[idx] = mk
-    name = scene_name or f"synthetic-{shape}"
-    scene = {"name": name, "shape": shape, "generator": "lightdome.sim.synthetic", "seed": seed}
-    cap_url = str(out / "capture.zarr")
-    store = CaptureStore.create(cap_url, n_frames=N, height=height, width=width,
-                                n_backgrounds=len(lambdas),
-                                attrs={"session": name, "camera": cam.to_dict(),
-                                       "lamp": {"distance_mm": lamp_distance, "intensity": 1.0},
-                                       "plan": {"name": "synthetic", "poses": poses.tolist()},
-                                       "scene": scene, "scene_name": name})
-    for j, (lam, plate) in enumerate(zip(lambdas, plates, strict=True)):
-        store.write_background(j, plate, lam)
     rng = np.random.default_rng(seed + 99)
-    for i in range(N):
-        measured = poses[i] + rng.normal(0, 0.05, 4)
-        store.write_frame(i, images[i], poses[i], measured, 1.7e9 + i, 10.0)
-    store.set_status("success")
+    measured = poses + rng.normal(0, 0.05, poses.shape)  # the servos' small mis-positioning
+    cap_url = str(out / "capture.zarr")
+    store = write_capture(scene, poses, cap_url, backgrounds_lambda=lambdas, measured=measured, seed=seed,
+                          session=name, include_scan=False, truth_labels=True)
+    store.group.attrs["simulation"] = {**store.attrs["simulation"], "generator": "lightdome.sim.synthetic",
+                                       "shape": shape}
+    from lightdome.sim.truth import LABEL_OBJECT
+
+    true_masks = np.asarray(CaptureStore.open(cap_url, mode="r").group["truth/labels"][...]) == LABEL_OBJECT
     np.save(out / "true_masks.npy", true_masks)
     # the scan: the object in the scanner's frame: x_scan = T⁻¹ x_obj, noise along the surface
     if scan_transform is None:
@@ -204,8 +205,13 @@ def write_synthetic(out_dir: str | Path, *, shape: str = "blob", poses: np.ndarr
         scan_transform[:3, 3] = [12.0, -6.0, 4.0]
     T = np.asarray(scan_transform, float)
     Ti = np.linalg.inv(T)
+    obj = build_object_mesh(scene)  # the object frame the renderer used
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(obj.vertices),
+                                     o3d.utility.Vector3iVector(obj.faces))
+    mesh.merge_close_vertices(1e-6)  # weld texture seams: a scan is one surface
+    verts = np.asarray(mesh.vertices)
     sv = verts @ Ti[:3, :3].T + Ti[:3, 3] + rng.normal(0, scan_noise, verts.shape)
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(sv), o3d.utility.Vector3iVector(faces))
+    mesh.vertices = o3d.utility.Vector3dVector(sv)
     mesh.compute_vertex_normals()
     scan_path = out / "scan.ply"
     o3d.io.write_triangle_mesh(str(scan_path), mesh)
