@@ -12,7 +12,7 @@ sim scan`` writes it) and the true masks beside the store (``true_masks.npy``, r
 ``lightdome sim truth`` can render it.
 
 The stage tests are calibrated on it: an asymmetric shape whose rotation the geometry alone fixes, no
-platform, 16 frames at 160 × 120 rendered in well under a few seconds.
+platform, 16 frames at 160 × 120 written in about a second (the truth renderer at one ray per pixel).
 """
 
 from __future__ import annotations
