@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -31,6 +32,26 @@ def browser():
 
 
 TOKEN = "test-token-7"
+
+
+@contextlib.contextmanager
+def dashboard_page(browser, base: str, *, width: int = 1280, height: int = 800, timeout_ms: int = 20_000,
+                   token: str | None = TOKEN):
+    """A page of the dashboard at ``base`` in a fresh browser context, with ``token`` in its session storage
+    as after the token prompt (None: no token given). On leaving, no JavaScript error may have happened."""
+    ctx = browser.new_context(viewport={"width": width, "height": height}, base_url=base)
+    errors: list[str] = []
+    try:
+        page = ctx.new_page()
+        page.set_default_timeout(timeout_ms)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        if token is not None:
+            page.goto("/")
+            page.evaluate(f"sessionStorage.setItem('lightdome.token', {token!r})")
+        yield page
+    finally:
+        ctx.close()
+    assert not errors, f"JavaScript errors on the page: {errors}"
 STANDINS = Path(__file__).with_name("standins.py")
 
 

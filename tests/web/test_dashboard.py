@@ -16,20 +16,16 @@ import pytest
 playwright_sync = pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import expect  # noqa: E402
 
+from tests.web.conftest import dashboard_page  # noqa: E402
+
 pytestmark = pytest.mark.browser
 
 
 
 @pytest.fixture
 def page(browser, stack):
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800}, base_url=stack.web)
-    pg = ctx.new_page()
-    pg.set_default_timeout(20_000)
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    yield pg
-    ctx.close()
-    assert not errors, f"JavaScript errors on the page: {errors}"
+    with dashboard_page(browser, stack.web, token=None) as pg:
+        yield pg
 
 
 def give_token(page, token):

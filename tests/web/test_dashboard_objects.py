@@ -18,7 +18,7 @@ import zarr
 
 from lightdome.stack import commands
 from tests.conftest import stop_process, wait_for
-from tests.web.conftest import STANDINS, TOKEN, free_port, healthy, start, start_gateway
+from tests.web.conftest import STANDINS, TOKEN, dashboard_page, free_port, healthy, start, start_gateway
 
 pytest.importorskip("playwright.sync_api")
 from playwright.sync_api import expect  # noqa: E402
@@ -70,22 +70,13 @@ def real(tmp_path, cylinder):
 
 
 def open_page(browser, base: str, width: int = 1280):
-    ctx = browser.new_context(viewport={"width": width, "height": 800}, base_url=base)
-    page = ctx.new_page()
-    page.set_default_timeout(30_000)
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto("/")
-    page.evaluate(f"sessionStorage.setItem('lightdome.token', {TOKEN!r})")  # as after the token prompt
-    return ctx, page, errors
+    return dashboard_page(browser, base, width=width, timeout_ms=30_000)
 
 
 @pytest.fixture
 def page(browser, real):
-    ctx, pg, errors = open_page(browser, real[0])
-    yield pg
-    ctx.close()
-    assert not errors, f"JavaScript errors on the page: {errors}"
+    with open_page(browser, real[0]) as pg:
+        yield pg
 
 
 def listed(base: str) -> list[str]:
@@ -252,8 +243,7 @@ def test_a_failed_render_clears_the_image_difference_and_psnr(page, real, artifa
 
 
 def test_at_420_px_the_render_is_above_the_sliders(browser, real, artifacts_dir):
-    ctx, page, errors = open_page(browser, real[0], width=420)
-    try:
+    with open_page(browser, real[0], width=420) as page:
         page.goto("/#/render/can")
         renders_after(page, 0)
         img = page.locator("#render-img").bounding_box()
@@ -261,9 +251,6 @@ def test_at_420_px_the_render_is_above_the_sliders(browser, real, artifacts_dir)
         assert img["width"] > 200 and img["y"] + img["height"] <= first["y"], (img, first)
         assert img["y"] < 800 / 2  # starts on the first screen
         page.screenshot(path=str(artifacts_dir / "render-narrow.png"), full_page=True)
-    finally:
-        ctx.close()
-    assert not errors, errors
 
 
 def test_a_finished_job_links_to_render_its_object(browser, stack, artifacts_dir):
@@ -271,8 +258,7 @@ def test_a_finished_job_links_to_render_its_object(browser, stack, artifacts_dir
     from tests.web.test_dashboard import make_object
 
     make_object(stack, "linked")
-    ctx, page, errors = open_page(browser, stack.web)
-    try:
+    with open_page(browser, stack.web) as page:
         page.goto("/#/jobs")
         link = page.locator("#jobs a[data-render=linked]")
         expect(link).to_have_text("Render →")
@@ -283,9 +269,6 @@ def test_a_finished_job_links_to_render_its_object(browser, stack, artifacts_dir
         link.click()
         expect(page.locator("#render-object")).to_have_value("linked")
         expect(page.locator("#render-img")).to_have_attribute("data-renders", re.compile(r"[1-9]"))
-    finally:
-        ctx.close()
-    assert not errors, errors
 
 
 def test_jobs_page_opens_with_the_session_of_its_link(browser, stack):
@@ -296,12 +279,8 @@ def test_jobs_page_opens_with_the_session_of_its_link(browser, stack):
     assert r.status_code == 200, r.text
     wait_for(lambda: client.get(f"{stack.web}/api/rig/v1/sessions/done-s").json()["state"] == "finished", 30,
              what="the session")
-    ctx, page, errors = open_page(browser, stack.web)
-    try:
+    with open_page(browser, stack.web) as page:
         page.goto("/#/jobs/done-s")
         expect(page.locator("#job-capture")).to_have_value("done-s")
         page.goto("/#/jobs/never-ran")
         expect(page.locator("#job-error")).to_contain_text("never-ran is not a finished capture")
-    finally:
-        ctx.close()
-    assert not errors, errors

@@ -23,7 +23,7 @@ from lightdome.sim.servos.testing import spawn_emulator  # noqa: E402
 from lightdome.stack import commands  # noqa: E402
 from tests.conftest import wait_for  # noqa: E402
 from tests.rig.conftest import sim_config  # noqa: E402
-from tests.web.conftest import TOKEN, free_port, healthy, start, start_gateway, stop  # noqa: E402
+from tests.web.conftest import TOKEN, dashboard_page, free_port, healthy, start, start_gateway, stop  # noqa: E402
 
 pytestmark = pytest.mark.browser
 TIME_SCALE = 20.0
@@ -57,16 +57,8 @@ def real_rig():
 
 @pytest.fixture
 def page(browser, real_rig):
-    ctx = browser.new_context(viewport={"width": 1280, "height": 800}, base_url=real_rig[0])
-    pg = ctx.new_page()
-    pg.set_default_timeout(20_000)
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.goto("/")
-    pg.evaluate(f"sessionStorage.setItem('lightdome.token', {TOKEN!r})")
-    yield pg
-    ctx.close()
-    assert not errors, f"JavaScript errors on the page: {errors}"
+    with dashboard_page(browser, real_rig[0]) as pg:
+        yield pg
 
 
 def servo(rig_url: str, axis: str) -> dict:

@@ -21,7 +21,7 @@ from lightdome.models.rig_config import RigConfig  # noqa: E402
 from lightdome.rig.capture import SAMPLE_SIM_CONFIG  # noqa: E402
 from lightdome.stack import commands  # noqa: E402
 from tests.conftest import ready_process, wait_for  # noqa: E402
-from tests.web.conftest import TOKEN, free_port, healthy, start, start_gateway, stop  # noqa: E402
+from tests.web.conftest import TOKEN, dashboard_page, free_port, healthy, start, start_gateway, stop  # noqa: E402
 
 pytestmark = pytest.mark.browser
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -65,16 +65,8 @@ def sim_stack():
 
 @pytest.fixture
 def page(browser, sim_stack):
-    ctx = browser.new_context(viewport={"width": 1280, "height": 900}, base_url=sim_stack[0])
-    pg = ctx.new_page()
-    pg.set_default_timeout(20_000)
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.goto("/")
-    pg.evaluate(f"sessionStorage.setItem('lightdome.token', {TOKEN!r})")
-    yield pg
-    ctx.close()
-    assert not errors, f"JavaScript errors on the page: {errors}"
+    with dashboard_page(browser, sim_stack[0], height=900) as pg:
+        yield pg
 
 
 def test_the_capture_page_sets_the_time_scale_of_the_simulated_stack(page, sim_stack, artifacts_dir):
