@@ -62,15 +62,6 @@ def wait(cond, timeout: float, what: str, interval: float = 0.1):
     raise SystemExit(f"timed out after {timeout}s waiting for {what}")
 
 
-def _free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-            return True
-        except OSError:
-            return False
-
-
 def _alive(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
@@ -92,9 +83,7 @@ class Stack:
         from lightdome.stack.commands import StackOptions
 
         self.data, self.redis_url, self.prefix = data, redis_url, prefix
-        port = commands.free_port()
-        while not all(_free(port + i) for i in range(5)):
-            port = commands.free_port()
+        port = commands.free_stack_port()
         self.ports = StackOptions.ports(port)
         self.url = {name: f"http://127.0.0.1:{p}" for name, p in self.ports.items()}
         data.mkdir(parents=True, exist_ok=True)

@@ -91,10 +91,7 @@ class Up:
 
 
 def start_up(data: Path, *, redis_url: str | None, env: dict | None = None, time_scale: float = 0.0) -> Up:
-    port = free_port()
-    # the stack takes port..port+4; make sure the next four are free too
-    while not all(_free(port + i) for i in range(5)):
-        port = free_port()
+    port = commands.free_stack_port()
     log = data / "up.log"
     data.mkdir(parents=True, exist_ok=True)
     argv = commands.argv(commands.up(data_dir=data, port=port, scene="can", width=64, height=48,
@@ -127,17 +124,6 @@ def stop_up(up: Up) -> int:
             os.killpg(up.proc.pid, signal.SIGKILL)
             up.proc.wait()
     return up.proc.returncode
-
-
-def _free(port: int) -> bool:
-    import socket
-
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-            return True
-        except OSError:
-            return False
 
 
 def pid_alive(pid: int) -> bool:

@@ -119,6 +119,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def port_is_free(port: int) -> bool:
+    """Whether ``port`` on 127.0.0.1 can be bound now."""
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def free_stack_port() -> int:
+    """A port P for ``lightdome up --port P`` whose stack ports (:meth:`StackOptions.ports`) are all free now."""
+    while True:
+        port = free_port()
+        if all(port_is_free(p) for p in StackOptions.ports(port).values()):
+            return port
+
+
 # ---- `lightdome up`: the processes of one lab machine -----------------------------------------------
 @dataclass
 class StackOptions:
