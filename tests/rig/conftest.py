@@ -73,3 +73,20 @@ def sim_rig(base: Path, time_scale: float = 20.0, drop_rate: float = 0.0, seed: 
 def rig(short_dir):
     with sim_rig(short_dir) as r:
         yield r
+
+
+@pytest.fixture
+def move_time_calls(monkeypatch) -> list[int]:
+    """A one-item list counting the plan estimator's move-time evaluations from now on (a plan's estimate
+    must be linear in its poses, not a search over all pairs)."""
+    import lightdome.models.plan as plan_mod
+
+    calls = [0]
+    real = plan_mod.move_time
+
+    def counted(*a):
+        calls[0] += 1
+        return real(*a)
+
+    monkeypatch.setattr(plan_mod, "move_time", counted)
+    return calls

@@ -64,23 +64,15 @@ def test_bad_input_is_a_4xx_that_says_what_is_wrong(rig):
     assert r.status_code == 422 and "20000" in r.text
 
 
-def test_estimate_needs_the_token_and_is_linear_in_the_pose_count(rig, monkeypatch):
+def test_estimate_needs_the_token_and_is_linear_in_the_pose_count(rig, move_time_calls):
     import random
 
-    import lightdome.models.plan as plan_mod
 
     plan = {"poses": [{"alpha": random.uniform(-170, 170), "beta": random.uniform(0, 60),
                        "lambda": random.uniform(20, 70)} for _ in range(4320)]}
     r = rig.post("/v1/plans/estimate", {"plan": plan}, auth=False)
     assert r.status_code == 401
-    calls = [0]
-    real = plan_mod.move_time
-
-    def counted(*a):
-        calls[0] += 1
-        return real(*a)
-
-    monkeypatch.setattr(plan_mod, "move_time", counted)
+    calls = move_time_calls
     r = rig.post("/v1/plans/estimate", {"plan": plan})
     assert r.status_code == 200 and r.json()["frames"] == 4320
     assert calls[0] <= 2 * 4320  # was n²/2 move-time evaluations (46 s of CPU for 4,320 poses)

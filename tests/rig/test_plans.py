@@ -52,21 +52,14 @@ def test_min_travel_order_is_a_permutation_and_beats_the_listed_order():
 @pytest.mark.parametrize("name,minutes,tilts,lamps", [("dense-1080", (4.0, 5.0), 60, 90),
                                                       ("dense-2016", (7.0, 8.0), 75, 90)])
 def test_dense_plans_cover_the_hemispheres_and_their_estimates_are_bounded_and_cheap(name, minutes, tilts, lamps,
-                                                                                     monkeypatch):
+                                                                                     move_time_calls):
     import lightdome.models.plan as plan_mod
 
     plan = builtin_plan(name)
     poses = plan.listed_poses()
     assert max(p.beta for p in poses) == tilts and min(p.lambda_ for p in poses) == 15
     assert max(p.lambda_ for p in poses) == lamps
-    calls = [0]
-    real = plan_mod.move_time
-
-    def counted(*a):
-        calls[0] += 1
-        return real(*a)
-
-    monkeypatch.setattr(plan_mod, "move_time", counted)
+    calls = move_time_calls
     est = estimate_plan(plan, RIG)
     assert len(poses) > plan_mod.GREEDY_MAX and calls[0] <= 2 * len(poses)  # the sweep: linear, no n² search
     assert est.frames == len(poses) and est.backgrounds == len({p.lambda_ for p in poses})
