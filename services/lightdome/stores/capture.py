@@ -120,6 +120,11 @@ class CaptureStore:
     def n_frames(self) -> int:
         return damage.array(self.group, "images", f"capture {self.url or '?'}").shape[0]
 
+    @property
+    def images_nbytes(self) -> int:
+        """Bytes of all frames decoded (n_frames × H × W × 3)."""
+        return damage.array(self.group, "images", f"capture {self.url or '?'}").nbytes
+
     def written_mask(self) -> np.ndarray:
         return np.asarray(self.read("written"), dtype=bool)
 

@@ -258,24 +258,18 @@ def _frames(cap: CaptureStore, batch: int = 12):
     paper-scale block's time. Bigger captures are streamed, so a worker's memory stays bounded."""
     import json
 
-    images = damage_array(cap, "images")
-    if images.nbytes <= frame_cache_bytes():
-        key = (cap.url, images.shape, json.dumps(cap.attrs, sort_keys=True, default=str))
-        if _frame_cache.get("key") != key:
-            _frame_cache.clear()  # the old capture's frames go before the new ones are read
-            _frame_cache.update(key=key, images=np.concatenate(
-                [cap.read("images", slice(a, min(a + batch, cap.n_frames))) for a in range(0, cap.n_frames, batch)]))
-        yield from _frame_cache["images"]
+    n = cap.n_frames
+    batches = (cap.read("images", slice(a, min(a + batch, n))) for a in range(0, n, batch))
+    nbytes = cap.images_nbytes
+    if nbytes > frame_cache_bytes():
+        for images in batches:
+            yield from images
         return
-    for a in range(0, cap.n_frames, batch):
-        yield from cap.read("images", slice(a, min(a + batch, cap.n_frames)))
-
-
-def damage_array(cap: CaptureStore, name: str):
-    """The zarr array ``name`` of a capture (shape, dtype), :class:`DamagedStore` if it cannot be opened."""
-    from lightdome.stores import damage
-
-    return damage.array(cap.group, name, f"capture {cap.url or '?'}")
+    key = (cap.url, nbytes, json.dumps(cap.attrs, sort_keys=True, default=str))
+    if _frame_cache.get("key") != key:
+        _frame_cache.clear()  # the old capture's frames go before the new ones are read
+        _frame_cache.update(key=key, images=np.concatenate(list(batches)))
+    yield from _frame_cache["images"]
 
 
 def peak_rss_mib() -> float:
