@@ -288,11 +288,11 @@ def test_a_block_that_lost_its_message_never_writes_over_fill(synth_capture, tmp
 
     # the stale copy: its first look (before computing) found the block not yet done
     late = stages.run_block(ctx, 0)
-    assert late == {"block": 0, "patches": 0, "skipped": True, "reason": "already in the store"}
+    assert late == {"block": 0, "patches": 0, "skipped": True, "reason": stages.BLOCK_ALREADY_WRITTEN}
     # the board's word decides when the store has no record of the block (a retry reset it, say)
     stages.open_out(ctx).group["blocks/done"][0] = False
     moved_on = stages.run_block(ctx, 0, may_write=lambda: False)
-    assert moved_on["skipped"] and moved_on["reason"] == "the job moved on"
+    assert moved_on["skipped"] and moved_on["reason"] == stages.BLOCK_JOB_MOVED_ON
     now = store_arrays(out)
     for name, value in after_fill.items():
         if name != "blocks/done":

@@ -191,12 +191,12 @@ def _register(app: Celery) -> None:
                 board.block_done(job_id, block)
                 return {"block": block, "patches": 0, "skipped": True}
             out = stages.run_block(spec, block, may_write=lambda: _may_write_block(board.get(job_id), spec))
-            if out.get("reason") == "already in the store":  # another copy of this task wrote it meanwhile
-                board.block_done(job_id, block)
-            elif not out.get("skipped") and _same_attempt(board, job_id, spec):  # a retry may have reset the board
-                board.block_done(job_id, block)
             if out.get("skipped"):
+                if out["reason"] == stages.BLOCK_ALREADY_WRITTEN:  # another copy of this task wrote it meanwhile
+                    board.block_done(job_id, block)
                 return {"block": block, "patches": 0, "skipped": True}
+            if _same_attempt(board, job_id, spec):  # a retry may have reset the board while this ran
+                board.block_done(job_id, block)
             return {"block": block, "patches": out.get("patches", 0),
                     **{k: out[k] for k in ("peak_rss_mib", "worker") if k in out}}
         return _guarded(self, spec, job_id, board_url, prefix, "blocks", work)

@@ -26,7 +26,14 @@ from lightdome.pipeline.geometry import (  # re-exported: the names stages.py ha
 from lightdome.stores.btf import EXCLUSION_KINDS
 
 from .align import align, refine_on_silhouettes
-from .blocks import FIT_BATCH_ELEMENTS, bilinear, extract_block, run_block
+from .blocks import (
+    BLOCK_ALREADY_WRITTEN,
+    BLOCK_JOB_MOVED_ON,
+    FIT_BATCH_ELEMENTS,
+    bilinear,
+    extract_block,
+    run_block,
+)
 from .carve import carve
 from .common import (
     JobInputError,
@@ -75,7 +82,7 @@ from .silhouettes import (
 from .truth import alignment_errors, scan_truth, true_masks_for, true_surface
 
 __all__ = [
-    "align", "alignment_errors", "as_params", "backdrop_of", "backdrop_of_noise", "bilinear", "camera_of",
+    "align", "alignment_errors", "BLOCK_ALREADY_WRITTEN", "BLOCK_JOB_MOVED_ON", "as_params", "backdrop_of", "backdrop_of_noise", "bilinear", "camera_of",
     "carve", "carve_volume", "difference_sigma", "EXCLUSION_KINDS", "extract_block", "fill",
     "fill_unseen_texels", "finalise", "FIT_BATCH_ELEMENTS", "frame_gains", "hull_masks", "icp_point_to_plane",
     "install", "iou", "is_capture_store", "JobInputError", "lamp_falloff_of", "lamp_of", "load_scan",

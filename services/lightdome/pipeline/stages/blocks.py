@@ -35,6 +35,9 @@ from .common import (
     worker_name,
 )
 
+# why run_block wrote nothing (its result's "reason")
+BLOCK_ALREADY_WRITTEN = "already in the store"
+BLOCK_JOB_MOVED_ON = "the job moved on"
 FIT_BATCH_ELEMENTS = 250_000  # observations (samples × texels × channels) fitted together
 
 
@@ -247,9 +250,9 @@ def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop,
         out[f"quality/{name}"] = q[name].astype(dtype)
     done = store.blocks_done()
     if block < done.size and done[block]:
-        return {"block": block, "patches": 0, "skipped": True, "reason": "already in the store"}
+        return {"block": block, "patches": 0, "skipped": True, "reason": BLOCK_ALREADY_WRITTEN}
     if may_write is not None and not may_write():
-        return {"block": block, "patches": 0, "skipped": True, "reason": "the job moved on"}
+        return {"block": block, "patches": 0, "skipped": True, "reason": BLOCK_JOB_MOVED_ON}
     store.write_block(start, stop, out)
     store.mark_block_done(block)
     progress("blocks", 1.0, f"block {block}: patches {start}-{stop - 1}")
