@@ -125,8 +125,33 @@ def _half_vector_factors(dirs: np.ndarray, terms, T: int) -> tuple[np.ndarray, n
     return tuple(np.broadcast_to(c[:, None, :], (B, T, M)) for c in local_half_vector(dirs))
 
 
+@dataclass(frozen=True)
+class FitSums:
+    """The sums every candidate fit of the same observations (``Yt`` (B, T, C, M), ``Wt`` (B, T, M)) and
+    diffuse regressor ``nlt`` (B, T, M) shares: computed once, not once per lobe and width tried."""
+
+    Yt: np.ndarray
+    Wb: np.ndarray
+    Yw: np.ndarray  # Yt with the unobserved entries zeroed
+    yy: np.ndarray  # (B, T, C) Σ_m y²
+    nlw: np.ndarray  # nlt with the unobserved entries zeroed
+    saa: np.ndarray  # (B, T) Σ_m nl²
+    say: np.ndarray  # (B, T, C) Σ_m y·nl
+
+    @classmethod
+    def of(cls, Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray) -> FitSums:
+        Yt = np.asarray(Yt, dtype=np.float64)
+        Wb = np.asarray(Wt, dtype=bool)
+        # W is 0/1, so with the unobserved entries zeroed in the factors every weighted sum is a plain one
+        Yw = Yt * Wb[:, :, None, :]
+        nlw = np.multiply(nlt, Wb)
+        return cls(Yt, Wb, Yw, np.einsum("btcm,btcm->btc", Yw, Yw), nlw, np.einsum("btm,btm->bt", nlw, nlw),
+                   np.einsum("btcm,btm->btc", Yw, nlw))
+
+
 def fit_phong_batch(Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray, rvt: np.ndarray, exponents=DEFAULT_EXPONENTS,
-                    bound_mask: np.ndarray | None = None, max_value: float = 510.0, ks_per: str = "texel"):
+                    bound_mask: np.ndarray | None = None, max_value: float = 510.0, ks_per: str = "texel",
+                    sums: FitSums | None = None):
     """:func:`fit_phong` for B patches at once, in texel-major layout: ``Yt`` (B, T, C, M), ``Wt``
     (B, T, M) bool, ``nlt``, ``rvt`` (B, T, M) Phong factors, ``bound_mask`` (B, T, M). Returns kd, ks
     (B, T, C), p (B,) and the total squared error (B,) of each patch.
@@ -139,42 +164,42 @@ def fit_phong_batch(Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray, rvt: np.nda
     few samples, if any; a per-texel ks is fitted to those few (or to none) and predicts new directions
     badly, where a shared ks pools every texel's view of the lobe (leave-out error on the simulated can:
     −10 to −14 %). The stored maps keep their shape: ks is the same at every texel of the patch.
+
+    ``sums``: :meth:`FitSums.of` (Yt, Wt, nlt), when several fits share them (the lobes tried in turn).
     """
     if ks_per not in ("texel", "patch"):
         raise ValueError(f"ks_per must be 'texel' or 'patch', not {ks_per!r}")
-    Yt = np.asarray(Yt, dtype=np.float64)
-    Wb = np.asarray(Wt, dtype=bool)
-    B = Yt.shape[0]
-    # W is 0/1, so with the unobserved entries zeroed in the factors every weighted sum is a plain one:
+    if sums is None:
+        sums = FitSums.of(Yt, Wt, nlt)
+    Wb, Yw, yy, nlw, saa, say = sums.Wb, sums.Yw, sums.yy, sums.nlw, sums.saa, sums.say
+    B = Yw.shape[0]
     # Σ W·nl·b = Σ nlw·bw, Σ W·b² = Σ bw², Σ W·b·y = Σ bw·y, with bw = (W·rv)^p
     E = len(exponents)
-    # every regressor in one preallocated (B, T, 1 + E, M) array: temporaries of this size cost more in
+    # every regressor in one preallocated (B, T, E, M) array: temporaries of this size cost more in
     # page faults than in arithmetic
-    A = np.empty(Wb.shape[:2] + (1 + E, Wb.shape[2]))
-    nlw = np.multiply(nlt, Wb, out=A[:, :, 0])
+    A = np.empty(Wb.shape[:2] + (E, Wb.shape[2]))
     rvw = np.multiply(rvt, Wb)
     p_prev = None
     for e, p in enumerate(exponents):
         if p_prev is not None and p == 2 * p_prev:  # the default exponents double: square the previous
-            np.multiply(A[:, :, e], A[:, :, e], out=A[:, :, e + 1])
+            np.multiply(A[:, :, e - 1], A[:, :, e - 1], out=A[:, :, e])
+        elif p == 1:  # a lobe's own regressor (fitted at "exponent" 1): pow() would only copy it, slowly
+            A[:, :, e] = rvw
         else:
-            np.power(rvw, p, out=A[:, :, e + 1])
+            np.power(rvw, p, out=A[:, :, e])
         p_prev = p
-    Yw = Yt * Wb[:, :, None, :]
-    proj = np.matmul(Yw, A.transpose(0, 1, 3, 2))  # (B, T, C, 1 + E): Σ_m y·nl, Σ_m y·b_e
-    say = proj[..., 0]
-    yy = np.einsum("btcm,btcm->btc", Yw, Yw)
-    saa = np.einsum("btm,btm->bt", nlw, nlw)
+    # (B, T, C, E): Σ_m y·b_e; one batched product for several exponents, einsum's loop for one
+    proj = np.einsum("btcm,btm->btc", Yw, A[:, :, 0])[..., None] if E == 1 else np.matmul(Yw, A.transpose(0, 1, 3, 2))
     # largest specular factor each texel was seen at (b = rv^p is monotonic in rv, so its max is rv_max^p)
     rv_seen = np.max(rvw if bound_mask is None else np.where(np.asarray(bound_mask, bool), rvt, 0.0), axis=2)
     best_kd = best_ks = None
     best_p = np.zeros(B)
     best_sse = np.full(B, np.inf)
     for e, p in enumerate(exponents):
-        bw = A[:, :, e + 1]
+        bw = A[:, :, e]
         sab = np.einsum("btm,btm->bt", nlw, bw)
         sbb = np.einsum("btm,btm->bt", bw, bw)
-        sby = proj[..., e + 1]
+        sby = proj[..., e]
         det = saa * sbb - sab * sab
         # the specular term is only identifiable if some samples lie near the highlight and the two
         # regressors are not collinear; otherwise (or if a coefficient comes out negative) fit one term
@@ -356,9 +381,23 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
 
     def censored_sse(kd, ks, spec):
         err = Yt - predict(kd, ks, nlt, spec)
-        err = np.where(sat[:, :, None, :], np.maximum(err, 0.0), err)
-        return np.sum(np.where(Wt[:, :, None, :], err * err, 0.0), axis=(1, 2, 3))
+        err *= Wt[:, :, None, :]
+        np.maximum(err, 0.0, out=err, where=sat[:, :, None, :])
+        return np.einsum("btcm,btcm->b", err, err)
 
+    if sat is not None:
+        # the clipped entries, few: a censored candidate's error is its fit's own (closed-form) error over
+        # the other observations plus theirs, computed where they are only
+        sb, st, sm = np.nonzero(sat)
+        y_sat, nl_sat = Yt[sb, st, :, sm], nlt[sb, st, sm]
+
+        def sat_sse(kd, ks, spec):
+            err = np.maximum(y_sat - kd[sb, st] * nl_sat[:, None] - ks[sb, st] * spec[sb, st, sm][:, None], 0.0)
+            return np.bincount(sb, weights=np.einsum("nc,nc->n", err, err), minlength=B)
+
+    sums = {False: FitSums.of(Yt, Wt, nlt)}
+    if sat is not None:
+        sums[True] = FitSums.of(Yt, Wt & ~sat, nlt)
     widths = widths or {}
     for fam in families:
         censor = fam.censored and sat is not None
@@ -366,10 +405,11 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
         for li in fam.members:
             for w in widths.get(fam.name, fam.widths):
                 S = reflectance.specular(li, float(w), cos)
-                kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, Wt & ~sat if censor else Wt, nlt, S, (1.0,),
-                                                       max_value=fam.max_value, ks_per=ks_per)
+                kd_m, ks_m, _, sse_m = fit_phong_batch(Yt, sums[censor].Wb, nlt, S, (1.0,),
+                                                       max_value=fam.max_value, ks_per=ks_per,
+                                                       sums=sums[censor])
                 if censor:
-                    sse_m = censored_sse(kd_m, ks_m, S)
+                    sse_m = sse_m + sat_sse(kd_m, ks_m, S)
                 # against another family's lobe it must win by its margin, among its own the smaller error
                 bar = score if fam.margin is None else np.where(np.isin(lobe, fam.members), score,
                                                                  fam.margin * score)

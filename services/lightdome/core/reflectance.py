@@ -25,7 +25,7 @@ Pure numpy (``lightdome.core`` is the importable library of the project).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -42,7 +42,10 @@ class Cosines:
     """What a model reads at one point (arrays broadcasting with each other and the width): max(n·l, 0),
     max(r·v, 0) (r = l mirrored about n), n·v, and the half vector h = unit(l + v) as n·h and its
     components along the tangent axes t', b' (:func:`half_vector_terms`). A model states which it needs
-    (:attr:`Model.needs`); the others may be None."""
+    (:attr:`Model.needs`); the others may be None.
+
+    ``memo`` keeps what the lobes compute from the cosines alone (or per scalar width), so a fit trying
+    many lobes and widths on the same cosines computes it once: never change the arrays after use."""
 
     nl: np.ndarray | None = None
     rv: np.ndarray | None = None
@@ -50,6 +53,7 @@ class Cosines:
     nh: np.ndarray | None = None
     ht: np.ndarray | None = None
     hb: np.ndarray | None = None
+    memo: dict = field(default_factory=dict, compare=False, repr=False)
 
 
 @dataclass(frozen=True)
@@ -131,7 +135,7 @@ def phong_lobe(rv, p) -> np.ndarray:
     return np.asarray(rv, np.float64) ** p
 
 
-def anisotropic_lobe(hz, ht, hb, p, lobe: int) -> np.ndarray:
+def anisotropic_lobe(hz, ht, hb, p, lobe: int, memo: dict | None = None) -> np.ndarray:
     """The anisotropic half-vector lobe ``lobe`` (the index of aniso_t or aniso_b) with base exponent
     ``p`` (a number or an array broadcasting with the rest), from n·h and the components of h along the
     tangent axes t', b' (docs/stores.md).
@@ -140,18 +144,27 @@ def anisotropic_lobe(hz, ht, hb, p, lobe: int) -> np.ndarray:
     across the fibres and long along them; Phong's lobe is round. On the can (fibre highlights with
     exponents 150 / 30) the lobe cut the leave-one-sample-out error of the fit by 8 % and, fitted with the
     capture's middle tilt left out, the 6 % darkness Phong predicts there to 1.5 %.
+
+    The exponent is e = p·q with q depending on the directions only, so S = exp(p · q·ln(n·h)); ``memo``
+    (a dict kept with the cosines) holds q·ln(n·h) for the next width.
     """
-    hz = np.asarray(hz, np.float64)
-    ht2 = np.asarray(ht, np.float64) ** 2
-    hb2 = np.asarray(hb, np.float64) ** 2
-    pt, pb = (ANISO_RATIO * p, p) if LOBES[int(lobe)] == "aniso_t" else (p, ANISO_RATIO * p)
-    tang = ht2 + hb2
-    e = np.where(tang > 1e-12, (pt * ht2 + pb * hb2) / np.maximum(tang, 1e-12), 0.5 * (pt + pb))
-    with np.errstate(divide="ignore"):
-        return np.where(hz > 0, np.exp(e * np.log(np.maximum(hz, 1e-300))), 0.0)
+    key = ("aniso", int(lobe))
+    got = None if memo is None else memo.get(key)
+    if got is None:
+        hz = np.asarray(hz, np.float64)
+        ht2 = np.asarray(ht, np.float64) ** 2
+        hb2 = np.asarray(hb, np.float64) ** 2
+        rt, rb = (ANISO_RATIO, 1.0) if LOBES[int(lobe)] == "aniso_t" else (1.0, ANISO_RATIO)
+        tang = ht2 + hb2
+        q = np.where(tang > 1e-12, (rt * ht2 + rb * hb2) / np.maximum(tang, 1e-12), 0.5 * (rt + rb))
+        got = (hz > 0, q * np.log(np.maximum(hz, 1e-300)))
+        if memo is not None:
+            memo[key] = got
+    lit, q_log_nh = got
+    return np.where(lit, np.exp(p * q_log_nh), 0.0)
 
 
-def ggx_lobe(nh, nl, nv, alpha, lobe: int) -> np.ndarray:
+def ggx_lobe(nh, nl, nv, alpha, lobe: int, memo: dict | None = None) -> np.ndarray:
     """The microfacet lobe ``lobe`` (the index of ggx or ggx_schlick) of width ``alpha`` from n·h, n·l
     and n·v (docs/stores.md): the GGX (Trowbridge–Reitz) distribution D with Smith's separable shadowing
     G = G1(n·l)·G1(n·v), as radiance under unit irradiance, D·G·F/(4 n·l n·v)·n·l, normalised to 1 at
@@ -161,20 +174,34 @@ def ggx_lobe(nh, nl, nv, alpha, lobe: int) -> np.ndarray:
 
     Rough plastic and rough metal highlights (Mitsuba's roughplastic / roughconductor) have GGX's long
     tails: a Phong lobe fitted to the samples is too broad at the peak and too dim beyond it.
+
+    ``memo`` (a dict kept with the cosines): the two lobes share D·G at a scalar width and the Fresnel
+    factor depends on the directions only, so each is computed once for all the candidates of a fit.
     """
-    nh = np.asarray(nh, np.float64)
-    nl = np.asarray(nl, np.float64)
-    nv = np.asarray(nv, np.float64)
-    a2 = np.asarray(alpha, np.float64) ** 2
-    ok = (nh > 0) & (nl > 0) & (nv > 0)
-    d = a2 / (nh * nh * (a2 - 1.0) + 1.0)
-    x, y = np.maximum(nl, 1e-12), np.maximum(nv, 1e-12)
-    g = (2.0 * x / (x + np.sqrt(a2 + (1.0 - a2) * x * x))) * (2.0 / (y + np.sqrt(a2 + (1.0 - a2) * y * y)))
-    s = d * d * g
+    key = ("ggx", float(alpha)) if memo is not None and np.ndim(alpha) == 0 else None
+    s = None if key is None else memo.get(key)
+    if s is None:
+        nh = np.asarray(nh, np.float64)
+        nl = np.asarray(nl, np.float64)
+        nv = np.asarray(nv, np.float64)
+        a2 = np.asarray(alpha, np.float64) ** 2
+        ok = (nh > 0) & (nl > 0) & (nv > 0)
+        d = a2 / (nh * nh * (a2 - 1.0) + 1.0)
+        x, y = np.maximum(nl, 1e-12), np.maximum(nv, 1e-12)
+        g = (2.0 * x / (x + np.sqrt(a2 + (1.0 - a2) * x * x))) * (2.0 / (y + np.sqrt(a2 + (1.0 - a2) * y * y)))
+        s = np.where(ok, d * d * g, 0.0)
+        if key is not None:
+            memo[key] = s
     if LOBES[int(lobe)] == "ggx_schlick":
-        lh = np.clip((nl + nv) / (2.0 * np.maximum(nh, 1e-12)), 0.0, 1.0)
-        s = s * (1.0 + (1.0 / GGX_F0 - 1.0) * (1.0 - lh) ** 5)
-    return np.where(ok, s, 0.0)
+        fresnel = None if memo is None else memo.get("fresnel")
+        if fresnel is None:
+            nh = np.asarray(nh, np.float64)
+            lh = np.clip((np.asarray(nl, np.float64) + nv) / (2.0 * np.maximum(nh, 1e-12)), 0.0, 1.0)
+            fresnel = 1.0 + (1.0 / GGX_F0 - 1.0) * (1.0 - lh) ** 5
+            if memo is not None:
+                memo["fresnel"] = fresnel
+        s = s * fresnel
+    return s
 
 
 _HALF = ("nh", "ht", "hb")
@@ -183,16 +210,16 @@ _ALPHA = "GGX width α (not an exponent)"
 _LOBES = (
     Model("phong", "specular", 0, "phong", ("rv",), lambda p, c: phong_lobe(c.rv, p), width=_EXPONENT,
           doc="Phong's round lobe max(r·v, 0)^p, the paper's"),
-    Model("aniso_t", "specular", 1, "aniso", _HALF, lambda p, c: anisotropic_lobe(c.nh, c.ht, c.hb, p, 1),
+    Model("aniso_t", "specular", 1, "aniso", _HALF, lambda p, c: anisotropic_lobe(c.nh, c.ht, c.hb, p, 1, c.memo),
           width=_EXPONENT + f" (p_t = {ANISO_RATIO:g} p, p_b = p)",
           doc="half-vector lobe sharp across the patch's t axis (fibres, weaves, brushed metal)"),
-    Model("aniso_b", "specular", 2, "aniso", _HALF, lambda p, c: anisotropic_lobe(c.nh, c.ht, c.hb, p, 2),
+    Model("aniso_b", "specular", 2, "aniso", _HALF, lambda p, c: anisotropic_lobe(c.nh, c.ht, c.hb, p, 2, c.memo),
           width=_EXPONENT + f" (p_t = p, p_b = {ANISO_RATIO:g} p)",
           doc="half-vector lobe sharp across the patch's b axis"),
-    Model("ggx", "specular", 3, "ggx", ("nh", "nl", "nv"), lambda a, c: ggx_lobe(c.nh, c.nl, c.nv, a, 3),
+    Model("ggx", "specular", 3, "ggx", ("nh", "nl", "nv"), lambda a, c: ggx_lobe(c.nh, c.nl, c.nv, a, 3, c.memo),
           width=_ALPHA, doc="microfacet GGX lobe with Smith shadowing, F = 1 (rough metals)"),
     Model("ggx_schlick", "specular", 4, "ggx", ("nh", "nl", "nv"),
-          lambda a, c: ggx_lobe(c.nh, c.nl, c.nv, a, 4), width=_ALPHA,
+          lambda a, c: ggx_lobe(c.nh, c.nl, c.nv, a, 4, c.memo), width=_ALPHA,
           doc=f"GGX with Schlick's Fresnel for a dielectric coat, F0 = {GGX_F0:g} (rough plastics)"),
 )
 

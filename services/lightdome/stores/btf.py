@@ -45,6 +45,7 @@ from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, test
     STORAGE_PROFILES,
     ZSTD_LEVEL,
     best_shuffle,
+    packed_chunks,
     packed_codec,
     quantise,
     quantise_affine,

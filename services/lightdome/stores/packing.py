@@ -23,6 +23,7 @@ from lightdome.stores.btf import (
     best_shuffle,
     closest_barycentric,
     grid_points,
+    packed_chunks,
     packed_codec,
     quantise,
     quantise_affine,
@@ -32,9 +33,9 @@ from lightdome.stores.btf import (
 def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, derive: bool = True,
          normal_smoothing_mm: float | None = None) -> dict:
     """Rewrite the arrays a renderer reads (:data:`APPEARANCE_ARRAYS`, :data:`GEOMETRY_ARRAYS`) in place
-    with the dtypes of ``STORAGE_PROFILES[profile]`` and Blosc/zstd ``level`` with byte shuffle; names,
-    shapes and chunks stay. A quantised array ``a`` is stored as integers with a float32 companion
-    ``a_scale`` (size 1 on the axes it is shared along): value = a × a_scale. The coefficients are first
+    with the dtypes of ``STORAGE_PROFILES[profile]`` and Blosc/zstd ``level`` with byte shuffle; names
+    and shapes stay, chunks grow to :func:`packed_chunks`. A quantised array ``a`` is stored as integers
+    with a float32 companion ``a_scale`` (size 1 on the axes it is shared along): value = a × a_scale. The coefficients are first
     refitted (least squares, per patch) against the eigen-textures as stored, so that a reader's
     ``coeffs @ basis`` is the nearest to the unpacked store's; then they are stored. Idempotent up to
     rounding; ``attrs.storage`` records the profile. Returns that record. Needs a writable store.
@@ -75,9 +76,9 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
     def write(n):
         q, sc, off = new[n]
         old = g[n]
-        chunks, fill = tuple(old.chunks), old.fill_value
+        chunks, fill = packed_chunks(tuple(old.chunks), q), old.fill_value
         g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=fill,
-                       compressors=packed_codec(level, best_shuffle(q, level)), overwrite=True)
+                       compressors=packed_codec(level, best_shuffle(q, level, chunks[0])), overwrite=True)
         g[n][...] = q
         sname = n + SCALE_SUFFIX
         if sc is not None:

@@ -53,7 +53,11 @@ for _b in (5, 4, 3):
     STORAGE_PROFILES[f"a{_b}"] = {**STORAGE_PROFILES[f"q{_b + 1}" if _b + 1 in (6, 5, 4) else "q4"],
                                   "phong/kd": ("uint8", (1, 2), _b, "affine"),
                                   "phong/ks": ("uint8", (1, 2), _b, "affine")}
-ZSTD_LEVEL = 9  # the Blosc/zstd level of packed arrays (byte shuffle)
+# the Blosc/zstd level of packed arrays: Blosc's 9 is zstd's slowest (22), which on the paper-scale can
+# packed the store 3 % smaller (12.4:1 instead of 12.0:1) for 5 s more of the job (3.4 s of them on the
+# coefficients, for 4 kB)
+ZSTD_LEVEL = 8
+PACKED_CHUNK_BYTES = 4 << 20  # uncompressed bytes per chunk of a packed array, at most (packed_chunks)
 
 
 def packed_codec(level: int = ZSTD_LEVEL, shuffle: str = "shuffle"):
@@ -64,10 +68,23 @@ def packed_codec(level: int = ZSTD_LEVEL, shuffle: str = "shuffle"):
     return BloscCodec(cname="zstd", clevel=level, shuffle=shuffle)
 
 
-def best_shuffle(values: np.ndarray, level: int = ZSTD_LEVEL) -> str:
+def packed_chunks(chunks: tuple[int, ...], values: np.ndarray) -> tuple[int, ...]:
+    """Chunks of a packed array: along axis 0 a whole number of its present chunks (the pipeline's blocks
+    of patches), up to :data:`PACKED_CHUNK_BYTES` of ``values``; the other axes as they are. Nothing
+    writes blocks after packing, and every chunk costs a file (an S3 object) and zarr's work per chunk:
+    at the block size, packing the paper-scale can wrote 57 chunks per array, and that, not the codec,
+    was most of its time."""
+    rows = max(int(values.shape[0]), 1) if values.ndim else 1
+    row_bytes = max(values.nbytes // rows, 1)
+    per = max(1, PACKED_CHUNK_BYTES // max(chunks[0] * row_bytes, 1))
+    return (min(chunks[0] * per, rows),) + tuple(chunks[1:])
+
+
+def best_shuffle(values: np.ndarray, level: int = ZSTD_LEVEL, rows: int | None = None) -> str:
     """``"bitshuffle"`` where it packs ``values`` smaller than the byte shuffle (multi-byte integers whose
-    high bits change slowly, such as triangle indices), else ``"shuffle"``."""
-    a = np.ascontiguousarray(values)
+    high bits change slowly, such as triangle indices), else ``"shuffle"``; tried on the first ``rows``
+    along axis 0 (a chunk; all of it when None)."""
+    a = np.ascontiguousarray(values if rows is None else values[:rows])
     if a.dtype.kind not in "iu" or a.dtype.itemsize < 2 or a.size == 0:
         return "shuffle"
     from numcodecs import Blosc
