@@ -326,6 +326,21 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     Y = np.asarray(Y)
     B, M, T, C = Y.shape
     valid = np.asarray(valid, dtype=bool)
+    seen = valid.any(axis=0)
+    if 0 < seen.sum() < M:
+        # a sample that no patch of the block counts adds nothing to any sum of the fits or the PCA: fit
+        # without it (a side patch of the can is valid in a quarter of the frames: the fits took 2.5× as
+        # long with all of them), then give the coefficients their rows back
+        out = compress_block(Y[:, seen], np.asarray(W)[:, seen], valid[:, seen], np.asarray(dirs)[:, seen],
+                             clamp=clamp, tolerance=tolerance, max_rank=max_rank, exponents=exponents,
+                             measure=measure, terms=None if terms is None else tuple(np.asarray(t)[:, seen] for t in terms),
+                             ks_per=ks_per, refit_outliers=refit_outliers, diffuse=diffuse, lobes=lobes,
+                             widths=widths)
+        for pc in out:
+            coeffs = np.zeros((M, pc.rank))
+            coeffs[seen] = pc.coeffs
+            pc.coeffs = coeffs
+        return out
     models = [DIFFUSE_MODELS.index(m) if m in DIFFUSE_MODELS else -1 for m in diffuse]
     if not models or min(models) < 0:
         raise ValueError(f"diffuse models must be a non-empty subset of {DIFFUSE_MODELS}, not {diffuse!r}")

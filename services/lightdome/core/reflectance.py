@@ -393,16 +393,27 @@ def view_cosines(dirs: np.ndarray) -> np.ndarray:
     return np.cos(np.deg2rad(np.asarray(dirs, np.float64)[..., 2]))
 
 
-def half_vector_terms(l, v, n, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # noqa: E741
-    """(n·h, h·t', h·b') for unit light and view vectors ``l``, ``v``, unit normals ``n`` and a tangent
-    reference ``t`` (…, 3) (the patch frame's t): t' = unit(t − (t·n) n), b' = n × t'."""
-    h = normalize(np.asarray(l, np.float64) + np.asarray(v, np.float64))
+def _dot(a, b) -> np.ndarray:
+    return np.einsum("...i,...i->...", a, b)
+
+
+def tangent_axes(n, t) -> tuple[np.ndarray, np.ndarray]:
+    """(t', b') for unit normals ``n`` and a tangent reference ``t`` (…, 3) (the patch frame's t):
+    t' = unit(t − (t·n) n), b' = n × t'."""
     n = np.asarray(n, np.float64)
     t = np.asarray(t, np.float64)
-    dot = lambda a, b: np.einsum("...i,...i->...", a, b)  # noqa: E731
-    tp = normalize(t - dot(t, n)[..., None] * n)
-    bp = np.cross(n, tp)
-    return dot(n, h), dot(tp, h), dot(bp, h)
+    tp = normalize(t - _dot(t, n)[..., None] * n)
+    return tp, np.cross(n, tp)
+
+
+def half_vector_terms(l, v, n, t, axes: tuple[np.ndarray, np.ndarray] | None = None,  # noqa: E741
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(n·h, h·t', h·b') for unit light and view vectors ``l``, ``v``, unit normals ``n`` and a tangent
+    reference ``t`` (…, 3) (the patch frame's t): t' = unit(t − (t·n) n), b' = n × t'. ``axes``:
+    :func:`tangent_axes` (n, t), when many directions meet the same normals."""
+    h = normalize(np.asarray(l, np.float64) + np.asarray(v, np.float64))
+    tp, bp = tangent_axes(n, t) if axes is None else axes
+    return _dot(np.asarray(n, np.float64), h), _dot(tp, h), _dot(bp, h)
 
 
 def local_half_vector(dirs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

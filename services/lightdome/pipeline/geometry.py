@@ -185,7 +185,9 @@ def icp_point_to_plane(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray
     fitness, rmse = 0.0, 0.0
     for _ in range(iterations):
         p = src @ T[:3, :3].T + T[:3, 3]
-        d, idx = tree.query(p, distance_upper_bound=max_dist, workers=-1)  # same result on any thread count
+        # one thread: for a few thousand points, starting the threads of workers=-1 cost more than the
+        # query (2.2 ms instead of 1.1 ms per query on two cores; 1,500 queries per job)
+        d, idx = tree.query(p, distance_upper_bound=max_dist)
         ok = np.isfinite(d)
         if ok.sum() < 6:
             break

@@ -103,6 +103,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
     n = nrm.reshape(-1, 3)
     hasf = has.reshape(-1)
     t_ref = np.repeat(frame[:, 0], T, axis=0)  # the patch frame's t at each of its texels
+    axes = reflectance.tangent_axes(n, t_ref)  # the same in every frame
     spacing = max(float(np.median(np.linalg.norm(np.diff(pos, axis=1), axis=2))), 0.05)
     eps = 0.02 * spacing  # shadow-ray start off the surface
     occl_tol = 2.0 * spacing  # a camera ray may hit a neighbouring facet of a noisy scan this much earlier
@@ -112,13 +113,14 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
         L_o = R.T @ lamp_position(poses[m, 3], lamp_d)
         vdir = normalize(c_o - x)
         ldir = normalize(L_o - x)
-        nv = np.sum(n * vdir, 1)
-        nl = np.sum(n * ldir, 1)
-        f_nl, f_rv = reflectance.phong_factors_from_cosines(nl, nv, np.sum(ldir * vdir, 1))  # docs/stores.md
+        nv = np.einsum("ij,ij->i", n, vdir)
+        nl = np.einsum("ij,ij->i", n, ldir)
+        f_nl, f_rv = reflectance.phong_factors_from_cosines(nl, nv, np.einsum("ij,ij->i", ldir, vdir))  # docs/stores.md
         tnl[:, m] = f_nl.reshape(Pb, T)
         trv[:, m] = f_rv.reshape(Pb, T)
         tnv[:, m] = nv.reshape(Pb, T)
-        for dst, term in zip((thz, tht, thb), reflectance.half_vector_terms(ldir, vdir, n, t_ref), strict=True):
+        for dst, term in zip((thz, tht, thb), reflectance.half_vector_terms(ldir, vdir, n, t_ref, axes),
+                             strict=True):
             dst[:, m] = term.reshape(Pb, T)
         # local directions of the whole patch (at its centre)
         tl, pl = local_angles(frame, normalize(L_o - centre))
@@ -148,7 +150,7 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
             shadowed[lit_c] = np.isfinite(sh)
             ok[lit_c[~shadowed[lit_c]]] = True
             col[ok] = bilinear(image, uv[ok])
-        saturated = ok & (col.max(axis=1) >= params.saturation)
+        saturated = ok & (np.maximum(np.maximum(col[:, 0], col[:, 1]), col[:, 2]) >= params.saturation)
         # a clipped pixel is still the best value there is for the brightest part of a highlight: kept at
         # its clipped value by default (+0.06 dB undeformed, +0.4 dB deformed on the can at 256², where
         # dropping them left the model to guess the peaks from dimmer neighbours; docs/pipeline.md)
@@ -216,11 +218,13 @@ def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop,
     # the Phong fits run on sub-blocks of patches at once (fewer, larger numpy calls) with a float64
     # working set that is the same for any number of images
     sub = max(1, FIT_BATCH_ELEMENTS // max(M * T * C, 1))
-    for a in range(0, Pb, sub):
-        idx = np.arange(a, min(a + sub, Pb))
-        idx = idx[valid[idx].any(1)]
-        if idx.size == 0:
-            continue
+    # patches that count the same samples fitted together: a sub-block fits the samples any of its patches
+    # counts (compress_block), so ordered by their valid samples (lexicographically) a sub-block of the
+    # paper-scale can carries 40 % of the frames instead of 68 % in index order; results are per patch
+    seen = np.flatnonzero(valid.any(1))
+    order = seen[np.lexsort(valid[seen].T[::-1])]
+    for a in range(0, order.size, sub):
+        idx = order[a:a + sub]
         pcs = btfmath.compress_block(Y[idx], W[idx], valid[idx], dirs[idx], clamp=params.clamp,
                                      tolerance=params.pca_tolerance, max_rank=K, exponents=exps,
                                      measure=params.pca_error,

@@ -108,7 +108,7 @@ def _noise_distance(image: np.ndarray, ref: np.ndarray, sigma: np.ndarray, ksize
     if ksize > 1:
         diff = cv2.GaussianBlur(diff, (ksize, ksize), 0)
     diff = diff.reshape(diff.shape[0], diff.shape[1], -1) / (np.asarray(sigma, np.float32) * gain)
-    return np.sqrt((diff ** 2).sum(axis=2))
+    return np.sqrt(np.einsum("hwc,hwc->hw", diff, diff))  # einsum: numpy's sum over a last axis of 3 is slow
 
 
 def _fill_holes(comp: np.ndarray) -> np.ndarray:
@@ -155,17 +155,21 @@ def silhouette_mask_noise(image: np.ndarray, plate: np.ndarray, backdrop: np.nda
         return np.zeros(m.shape, bool)
     mask = _fill_holes(keep[labels])
     if refine == "alpha":
-        ref = np.where((dp <= db)[..., None], plate, backdrop).astype(np.float32)
-        img = image.astype(np.float32)
-        inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(np.float32)
+        # only the border moves: work on the mask's bounding box, 4 px wider than the 7×7 box filter
+        # needs (the same result, on a fifth of the frame)
+        x, y, w, h = cv2.boundingRect(mask.astype(np.uint8))
+        box = (slice(max(y - 4, 0), y + h + 4), slice(max(x - 4, 0), x + w + 4))
+        ref = np.where((dp[box] <= db[box])[..., None], plate[box], backdrop[box]).astype(np.float32)
+        img = image[box].astype(np.float32)
+        inner = cv2.erode(mask[box].astype(np.uint8), np.ones((3, 3), np.uint8)).astype(np.float32)
         cnt = cv2.boxFilter(inner, -1, (7, 7), normalize=False)
         fg = cv2.boxFilter(img * inner[..., None], -1, (7, 7), normalize=False) / np.maximum(cnt, 1)[..., None]
         fb = fg - ref
-        contrast = (fb ** 2).sum(axis=2)
-        alpha = ((img - ref) * fb).sum(axis=2) / np.maximum(contrast, 1e-6)
+        contrast = np.einsum("hwc,hwc->hw", fb, fb)
+        alpha = np.einsum("hwc,hwc->hw", img - ref, fb) / np.maximum(contrast, 1e-6)
         # only where the object's colour stands clear of the backdrop is the fraction meaningful
         clear = contrast > (6.0 * float(np.mean(sigma))) ** 2
-        mask &= ~((inner == 0) & (cnt > 0) & clear & (alpha < 0.5))
+        mask[box] &= ~((inner == 0) & (cnt > 0) & clear & (alpha < 0.5))
     elif refine == "grabcut":
         sure = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         sure &= dm > high
