@@ -62,11 +62,22 @@ def test_patch_frames_are_orthonormal_and_consistent(inline_store):
     assert (lay["texel_face"] >= 0).mean() > 0.9
 
 
-def test_unseen_directions_are_filled_and_flagged(inline_store):
-    st = BTFStore.open(inline_store)
-    valid, filled = st.valid, st.filled
+def test_unseen_directions_are_filled_and_flagged(synth_capture, tmp_path):
+    from lightdome.models.jobs import JobRequest, PipelineParams
+    from lightdome.pipeline import stages
+    from tests.pipeline.conftest import SMALL
+
+    # a tight PCA tolerance gives every patch eigen-textures: fill then has samples that neighbours saw
+    # (at the default, most patches of this small capture keep none, and what fill finds varies)
+    out = str(tmp_path / "filled.zarr")
+    stages.run_inline(JobRequest(capture=synth_capture["capture"], scan=synth_capture["scan"], out=out,
+                                 params=PipelineParams(**SMALL, pack=False, pca_tolerance=1e-4)).model_dump())
+    st = BTFStore.open(out)
+    valid, filled, rank = st.valid, st.filled, np.asarray(st.rank)
     assert filled.any()
     assert not (filled & valid).any()  # only unseen samples are filled
+    assert not filled[rank == 0].any()  # a patch without eigen-textures has no residual to fill
+    assert st.quality["fill"]["filled_samples"] == int(filled.sum())
 
 
 def test_report_command_prints_json(inline_store):

@@ -274,8 +274,9 @@ def test_a_block_that_lost_its_message_never_writes_over_fill(synth_capture, tmp
     from tests.pipeline.conftest import store_arrays
 
     out = str(tmp_path / "obj.zarr")
+    # a tight PCA tolerance gives every patch eigen-textures, so fill has samples to fill from neighbours
     spec = JobRequest(capture=synth_capture["capture"], scan=synth_capture["scan"], out=out,
-                      params=PipelineParams(**SMALL, pack=False)).model_dump()
+                      params=PipelineParams(**SMALL, pack=False, pca_tolerance=1e-4)).model_dump()
     ctx = stages.StageContext.of(sizing.resolve(spec))
     for fn in stages.SEQUENTIAL.values():
         fn(ctx)

@@ -80,10 +80,13 @@ def render_masks(vertices, faces, cam: PinholeCamera, poses: np.ndarray, step: i
 
 
 def render_masks_moved(scene, T: np.ndarray, cam: PinholeCamera, poses: np.ndarray, step: int = 1,
-                       rays: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                       rays: tuple[np.ndarray, np.ndarray] | None = None,
+                       bounds: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Like :func:`render_masks` for the mesh moved by T (scene built once in the mesh's own frame):
     the rays are moved by T⁻¹ instead of the mesh by T. ``rays``: ``cam.pixel_rays()`` already subsampled
-    by ``step`` (the alignment scores hundreds of poses with the same camera)."""
+    by ``step`` (the alignment scores hundreds of poses with the same camera). ``bounds``: the mesh's
+    axis-aligned box (lo, hi) in its own frame; then only the pixels inside the box's projection get rays
+    (every other one misses; the same masks, for a quarter of the rays on the can)."""
     import open3d as o3d
 
     if rays is None:
@@ -92,15 +95,29 @@ def render_masks_moved(scene, T: np.ndarray, cam: PinholeCamera, poses: np.ndarr
     else:
         origin, dirs = rays
     h, w = dirs.shape[:2]
-    flat = dirs.reshape(-1, 3)
     Ti = np.linalg.inv(T)
     out = np.zeros((len(poses), h, w), bool)
-    buf = np.empty((len(flat), 6), np.float32)
+    corners = None
+    if bounds is not None:
+        lo, hi = (np.asarray(b, np.float64) for b in bounds)
+        corners = transform(T, np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+                                         for i in (0, 1) for j in (0, 1) for k in (0, 1)]))
     for i, pose in enumerate(poses):
         R = object_rotation(*pose[:3])
+        r0, r1, c0, c1 = 0, h, 0, w
+        if corners is not None:
+            uv, z = cam.project(corners @ R.T)
+            if np.all(z > 0):  # the box's projection holds the mesh's: a cell of margin for the pixel grid
+                c0, r0 = np.maximum(np.floor(uv.min(0) / step).astype(int) - 1, 0)
+                c1, r1 = np.minimum(np.ceil(uv.max(0) / step).astype(int) + 2, (w, h))
+                if r1 <= r0 or c1 <= c0:
+                    continue
+        flat = dirs[r0:r1, c0:c1].reshape(-1, 3)
+        buf = np.empty((len(flat), 6), np.float32)
         buf[:, 3:] = flat @ (R @ Ti[:3, :3].T)
         buf[:, :3] = Ti[:3, :3] @ (R.T @ origin) + Ti[:3, 3]
-        out[i] = np.isfinite(scene.cast_rays(o3d.core.Tensor(buf))["t_hit"].numpy()).reshape(h, w)
+        hit = np.isfinite(scene.cast_rays(o3d.core.Tensor(buf))["t_hit"].numpy())
+        out[i, r0:r1, c0:c1] = hit.reshape(r1 - r0, c1 - c0)
     return out
 
 

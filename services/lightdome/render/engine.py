@@ -138,7 +138,9 @@ def _nearest_texel(data: BTFData, x: np.ndarray) -> tuple[np.ndarray, np.ndarray
         from scipy.spatial import cKDTree
 
         flat = np.flatnonzero(data.texel_ok.ravel())
-        tree = (cKDTree(data.rest_texel_points.reshape(-1, 3)[flat]), flat)
+        # unbalanced: texel centres lie on regular grids, where it answers several times faster
+        tree = (cKDTree(data.rest_texel_points.reshape(-1, 3)[flat], balanced_tree=False, compact_nodes=False),
+                flat)
         data._texel_tree = tree
     kd, flat = tree
     _, idx = kd.query(x)

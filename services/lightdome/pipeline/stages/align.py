@@ -74,6 +74,7 @@ def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     extent = float(np.linalg.norm(hv.max(0) - hv.min(0)))
     voxel = extent / 40.0
     scan_scene = raycast_scene(sv, sf)
+    bounds = (sv.min(0), sv.max(0))
     origin, dirs = cam.pixel_rays()
 
     def silhouette_score(n_frames: int, step: int):
@@ -89,7 +90,7 @@ def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
         rays = (origin, np.ascontiguousarray(dirs[::step, ::step]))
 
         def score(Tm):
-            rm = render_masks_moved(scan_scene, Tm, cam, poses[sub], step, rays)
+            rm = render_masks_moved(scan_scene, Tm, cam, poses[sub], step, rays, bounds)
             return float(np.mean([iou(rm[i] & reliable[i], target[i] & reliable[i]) for i in range(len(sub))]))
         return score
 
@@ -134,7 +135,8 @@ def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
         if after > before:
             T = Tf
     # full-capture reprojection IoU
-    allm = render_masks_moved(scan_scene, T, cam, poses, step, (origin, np.ascontiguousarray(dirs[::step, ::step])))
+    allm = render_masks_moved(scan_scene, T, cam, poses, step, (origin, np.ascontiguousarray(dirs[::step, ::step])),
+                              bounds)
     full = masks[:, ::step, ::step]
     reproj_iou = float(np.mean([iou(allm[i], full[i]) for i in range(len(poses))]))
     figures = {"icp_fitness": fitness, "icp_rmse_mm": rmse, "reprojection_iou": reproj_iou,
