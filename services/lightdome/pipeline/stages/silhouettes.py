@@ -4,7 +4,9 @@ with hysteresis), scored against the true masks where the capture is simulated."
 from __future__ import annotations
 
 import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -24,6 +26,8 @@ from .common import (
     record,
 )
 from .truth import true_masks_for
+
+SILHOUETTE_THREADS = min(4, os.cpu_count() or 1)  # frames masked at once
 
 
 def silhouette_mask(image: np.ndarray, plate: np.ndarray, threshold: float, kernel_px: int,
@@ -252,23 +256,31 @@ def silhouettes(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     masks = np.zeros((N, cam.height, cam.width), bool)
     method = params.silhouette_method
     figures: dict = {"method": method}
+    sigma = None
     if method == "noise":
         sigma = difference_sigma(cap)
         figures["noise_sigma"] = [round(float(x), 3) for x in sigma]
-    for i, image in enumerate(_frames(cap)):
+    def mask_of(job):
+        image, plate, backdrop = job
         if method == "noise":
-            low = params.silhouette_low_sigma
-            plate, backdrop = _plate(cap, poses[i, 3], params.silhouette_threshold, sigma, low)
-            masks[i] = silhouette_mask_noise(
-                image, plate, backdrop, sigma, low=low,
-                high=params.silhouette_high_sigma, kernel_px=params.morphology_px,
-                refine=params.silhouette_refine)
-        else:
-            plate, backdrop = _plate(cap, poses[i, 3], params.silhouette_threshold)
-            masks[i] = silhouette_mask(image, plate, params.silhouette_threshold, params.morphology_px,
-                                       backdrop)
-        if i % 8 == 7:
-            progress("silhouettes", (i + 1) / N, f"frame {i + 1}/{N}")
+            return silhouette_mask_noise(image, plate, backdrop, sigma, low=params.silhouette_low_sigma,
+                                         high=params.silhouette_high_sigma, kernel_px=params.morphology_px,
+                                         refine=params.silhouette_refine)
+        return silhouette_mask(image, plate, params.silhouette_threshold, params.morphology_px, backdrop)
+
+    # frames on threads (OpenCV and numpy release the GIL): this stage runs alone in the job, so a worker
+    # machine's other cores are idle; a few frames at a time, so memory stays that of a few frames
+    batch: list[tuple[int, tuple]] = []
+    with ThreadPoolExecutor(max_workers=SILHOUETTE_THREADS) as pool:
+        for i, image in enumerate(_frames(cap)):
+            plates = (_plate(cap, poses[i, 3], params.silhouette_threshold, sigma, params.silhouette_low_sigma)
+                      if method == "noise" else _plate(cap, poses[i, 3], params.silhouette_threshold))
+            batch.append((i, (image, *plates)))
+            if len(batch) == 8 or i == N - 1:
+                for (k, _), m in zip(batch, pool.map(mask_of, [job for _, job in batch]), strict=True):
+                    masks[k] = m
+                batch = []
+                progress("silhouettes", (i + 1) / N, f"frame {i + 1}/{N}")
     store.write_array("silhouettes/masks", masks, chunks=(1, cam.height, cam.width))
     empty = int((masks.reshape(N, -1).sum(1) == 0).sum())
     if empty == N:
