@@ -130,7 +130,6 @@ class FitSums:
     """The sums every candidate fit of the same observations (``Yt`` (B, T, C, M), ``Wt`` (B, T, M)) and
     diffuse regressor ``nlt`` (B, T, M) shares: computed once, not once per lobe and width tried."""
 
-    Yt: np.ndarray
     Wb: np.ndarray
     Yw: np.ndarray  # Yt with the unobserved entries zeroed
     yy: np.ndarray  # (B, T, C) Σ_m y²
@@ -145,7 +144,7 @@ class FitSums:
         # W is 0/1, so with the unobserved entries zeroed in the factors every weighted sum is a plain one
         Yw = Yt * Wb[:, :, None, :]
         nlw = np.multiply(nlt, Wb)
-        return cls(Yt, Wb, Yw, np.einsum("btcm,btcm->btc", Yw, Yw), nlw, np.einsum("btm,btm->bt", nlw, nlw),
+        return cls(Wb, Yw, np.einsum("btcm,btcm->btc", Yw, Yw), nlw, np.einsum("btm,btm->bt", nlw, nlw),
                    np.einsum("btcm,btm->btc", Yw, nlw))
 
 
