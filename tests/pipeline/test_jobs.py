@@ -247,6 +247,27 @@ def test_patch_count_follows_the_capture_resolution():
     assert auto_patch_count(large, 1.0, 14) == 16  # never fewer than 16 patches
 
 
+def test_blocks_shrink_with_the_frames_so_a_block_s_observations_stay_bounded(synth_capture):
+    """Up to about 1,100 frames of 14² patches a block holds 32 patches; beyond, fewer, so that its
+    observations of every frame (what the per-patch PCA needs at once) stay within the budget."""
+    from lightdome.models.jobs import PipelineParams
+    from lightdome.pipeline import sizing
+
+    assert sizing.auto_block_size(72, 14) == sizing.auto_block_size(1080, 14) == 32
+    for frames in (2016, 5000, 22801):
+        b = sizing.auto_block_size(frames, 14)
+        assert 1 <= b < 32
+        assert b * frames * 14 ** 2 * sizing.BLOCK_BYTES_PER_OBSERVATION <= sizing.BLOCK_MEMORY_BYTES
+        assert (b + 1) * frames * 14 ** 2 * sizing.BLOCK_BYTES_PER_OBSERVATION > sizing.BLOCK_MEMORY_BYTES
+    assert sizing.auto_block_size(10 ** 7, 14) == 1  # never none
+    # a job that names neither gets both from the capture; one that names the block size keeps it
+    base = {"capture": synth_capture["capture"], "scan": synth_capture["scan"], "out": "/unused.zarr"}
+    spec = sizing.resolve({**base, "params": PipelineParams().model_dump()})
+    assert spec["params"]["block_size"] == 32 and spec["params"]["n_patches"] >= 16
+    kept = sizing.resolve({**base, "params": PipelineParams(block_size=5, n_patches=40).model_dump()})
+    assert (kept["params"]["block_size"], kept["params"]["n_patches"]) == (5, 40)
+
+
 def test_a_stale_task_that_fails_after_the_job_finished_leaves_the_job_and_its_store(tmp_path, monkeypatch):
     """A worker cut off from the network whose block was redelivered, and the job finished meanwhile: its
     copy failing later (when the network returns) must neither fail the job nor mark the store, which on

@@ -21,7 +21,10 @@ class PipelineParams(BaseModel):
         None, ge=1, le=20000, description="number of patches the mesh is cut into; null (the default): "
         "chosen from the capture so that texels are √2 finer than the camera's pixels on the object "
         "(about 1,800 for the simulated can at 640×480; see docs/pipeline.md)")
-    block_size: int = Field(32, ge=1, le=4096, description="patches per chord task (= store chunk along P)")
+    block_size: int | None = Field(
+        None, ge=1, le=4096, description="patches per chord task (= store chunk along P); null (the default): "
+        "32, or fewer where a block's observations of every frame would pass 256 MiB (beyond about 1,100 "
+        "frames of 14² patches), so a worker's memory does not grow with the frames (docs/pipeline.md)")
     voxel_resolution: int = Field(64, ge=16, le=256, description="voxels per side of the carving volume")
     silhouette_threshold: float = Field(25.0, gt=0, le=255,
                                         description="max-channel difference to the plate that counts as object")

@@ -152,7 +152,8 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"job failed: {exc}", err=True)
             raise typer.Exit(1) from exc
         typer.echo(f"{spec['params']['n_patches']} patches of {spec['params']['patch_size']}² texels"
-                   + (" (chosen from the capture's camera; --n-patches to set)" if not p.get("n_patches") else ""))
+                   + (" (chosen from the capture's camera; --n-patches to set)" if not p.get("n_patches") else "")
+                   + f", {stages.n_blocks_of(spec['params'])} blocks of {spec['params']['block_size']}")
         cols = (TextColumn("{task.description:<28}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
                 TimeRemainingColumn())
         if eager:
