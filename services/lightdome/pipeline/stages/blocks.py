@@ -115,13 +115,6 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
         ldir = normalize(L_o - x)
         nv = np.einsum("ij,ij->i", n, vdir)
         nl = np.einsum("ij,ij->i", n, ldir)
-        f_nl, f_rv = reflectance.phong_factors_from_cosines(nl, nv, np.einsum("ij,ij->i", ldir, vdir))  # docs/stores.md
-        tnl[:, m] = f_nl.reshape(Pb, T)
-        trv[:, m] = f_rv.reshape(Pb, T)
-        tnv[:, m] = nv.reshape(Pb, T)
-        for dst, term in zip((thz, tht, thb), reflectance.half_vector_terms(ldir, vdir, n, t_ref, axes),
-                             strict=True):
-            dst[:, m] = term.reshape(Pb, T)
         # local directions of the whole patch (at its centre)
         tl, pl = local_angles(frame, normalize(L_o - centre))
         tv, pv = local_angles(frame, normalize(c_o - centre))
@@ -133,6 +126,14 @@ def extract_block(cap: CaptureStore, store: BTFStore, start: int, stop: int, par
         grazing = ~back & ((nv < cos_graze) | (nl < cos_graze))
         # rays only for texels that could be seen at all (in view, facing the camera, not grazing)
         cand = np.flatnonzero(hasf & ~outside & ~back & ~grazing)
+        # the per-texel model terms where a texel can be an observation (the fits read no other: they stay 0)
+        c = cand
+        f_nl, f_rv = reflectance.phong_factors_from_cosines(nl[c], nv[c], np.einsum("ij,ij->i", ldir[c], vdir[c]))
+        hv = reflectance.half_vector_terms(ldir[c], vdir[c], n[c], t_ref[c], (axes[0][c], axes[1][c]))
+        for dst, term in zip((tnl, trv, tnv, thz, tht, thb), (f_nl, f_rv, nv[c], *hv), strict=True):
+            row = np.zeros(len(x), np.float32)
+            row[c] = term
+            dst[:, m] = row.reshape(Pb, T)
         occluded = np.zeros(len(x), bool)
         shadowed = np.zeros(len(x), bool)
         ok = np.zeros(len(x), bool)
