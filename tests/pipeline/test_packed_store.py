@@ -66,3 +66,29 @@ def test_a_packed_store_keeps_no_coefficients_the_renderer_never_reads(inline_st
         r1 = packed[p][valid[p]][:, :k] @ b1
         err, ref = err + ((r1 - r0) ** 2).sum(), ref + (r0 ** 2).sum()
     assert np.sqrt(err / ref) < 0.2, np.sqrt(err / ref)
+
+
+def test_texel_faces_that_derive_differently_are_listed_not_all_kept(inline_store, tmp_path):
+    """Where the closest-face query decides a few texels differently from the pipeline (ties at ridges), the
+    packed store lists those texels (``patches/texel_face_fix``) instead of keeping every texel's face; a
+    reader gets the pipeline's faces exactly, and packing again changes nothing."""
+    url = str(tmp_path / "f.zarr")
+    shutil.copytree(inline_store, url)
+    st = BTFStore.open(url, "r+")
+    face = np.asarray(st.group["patches/texel_face"][...])
+    n_faces = st.group["mesh/faces"].shape[0]
+    flat = face.reshape(-1)
+    moved = np.flatnonzero(flat >= 0)[[3, 50, 400]]
+    flat[moved] = (flat[moved] + n_faces // 2) % n_faces  # faces far from the texels: no derivation gives them
+    st.group["patches/texel_face"][...] = face
+    for round_ in range(2):
+        storage = BTFStore.open(url, "r+").pack()
+        assert "patches/texel_face" in storage["derived"], round_
+        assert storage["derive_errors"]["patches/texel_face"] == 0.0
+        assert storage["derive_errors"]["patches/texel_face_fixed_texels"] >= 3
+        packed = BTFStore.open(url)
+        assert not packed.group["patches/texel_face"].nchunks_initialized  # derived on reading
+        np.testing.assert_array_equal(packed._a("patches/texel_face"), face)
+        fix = np.asarray(packed.group["patches/texel_face_fix"][...])
+        assert set(moved) <= set(fix[:, 0].tolist())
+        assert packed.byte_counts()["arrays"]["patches/texel_face_fix"] > 0  # counted as the renderer's

@@ -39,6 +39,7 @@ from lightdome.stores.derived import (  # noqa: F401 (re-exported: packing, test
 )
 from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, tests, bench)
     APPEARANCE_ARRAYS,
+    FIX_SUFFIX,
     GEOMETRY_ARRAYS,
     OFFSET_SUFFIX,
     SCALE_SUFFIX,

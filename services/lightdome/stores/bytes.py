@@ -12,7 +12,13 @@ from __future__ import annotations
 import numpy as np
 import zarr
 
-from lightdome.stores.storage import APPEARANCE_ARRAYS, GEOMETRY_ARRAYS, OFFSET_SUFFIX, SCALE_SUFFIX
+from lightdome.stores.storage import (
+    APPEARANCE_ARRAYS,
+    FIX_SUFFIX,
+    GEOMETRY_ARRAYS,
+    OFFSET_SUFFIX,
+    SCALE_SUFFIX,
+)
 
 
 def listing(group: zarr.Group, url: str = "") -> dict[str, int]:
@@ -62,7 +68,7 @@ def byte_counts(sizes: dict[str, int], pixels: tuple[int, int, str]) -> dict:
     all frames × 3 (8-bit RGB) and ``compression_ratio`` = raw_object_bytes / renderer."""
     kind_of = {n: "appearance" for n in APPEARANCE_ARRAYS} | {n: "geometry" for n in GEOMETRY_ARRAYS}
     for n, k in list(kind_of.items()):
-        kind_of[n + SCALE_SUFFIX] = kind_of[n + OFFSET_SUFFIX] = k
+        kind_of[n + SCALE_SUFFIX] = kind_of[n + OFFSET_SUFFIX] = kind_of[n + FIX_SUFFIX] = k
     groups = {n.rsplit("/", 1)[0] for n in kind_of}
     out = {"appearance": 0, "geometry": 0, "metadata": 0, "other": 0}
     arrays: dict[str, int] = {}

@@ -96,7 +96,9 @@ def open_group(url: str, mode: str, store_kind: str):
     import zarr
 
     try:
-        return zarr.open_group(url, mode=mode, zarr_format=3)
+        # a store opened to write must see what it writes: zarr would look new arrays up in the root's
+        # consolidated metadata (written by finalise), which still describes the old ones
+        return zarr.open_group(url, mode=mode, zarr_format=3, **({} if mode == "r" else {"use_consolidated": False}))
     except (FileNotFoundError, zarr.errors.GroupNotFoundError, FileExistsError, zarr.errors.ContainsGroupError,
             zarr.errors.ContainsArrayError):
         raise

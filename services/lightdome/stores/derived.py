@@ -8,12 +8,14 @@ import numpy as np
 
 from lightdome.core.conventions import normalize
 from lightdome.stores.raycast import raycast_scene
+from lightdome.stores.storage import FIX_SUFFIX
 
 # arrays a packed store may keep without chunks, derived on reading from the others (docs/stores.md,
 # "Storage"): the array's attribute ``derived`` says from what
 DERIVED = {
     "patches/texel_face": "the mesh face closest to the texel's grid point (patches/uv_origin, uv_axes), -1 where "
-                          "that closest point is farther than half the patch side |uv_axes[0]| from it",
+                          "that closest point is farther than half the patch side |uv_axes[0]| from it; except "
+                          "the texels listed in patches/texel_face_fix (flat texel index, face)",
     "patches/texel_bary": "closest point of the texel's grid point (patches/uv_origin, uv_axes) in its face "
                           "patches/texel_face (1/3 each where the face is -1)",
     "patches/texel_position": "sum_k texel_bary[k] * mesh/vertices[mesh/faces[texel_face]][k] (0 where the face "
@@ -96,7 +98,12 @@ def derive(store, name: str) -> np.ndarray:
         prim = ans["primitive_ids"].numpy().astype(np.int64)
         side = np.repeat(np.linalg.norm(axes[:, 0], axis=1), S * S)
         far = np.linalg.norm(ans["points"].numpy().astype(np.float64) - grid, axis=1) > 0.5 * side
-        return np.where(far, -1, prim).astype(np.int32).reshape(-1, S, S)
+        face = np.where(far, -1, prim).astype(np.int32)
+        fix = name + FIX_SUFFIX
+        if fix in store.group and store.group[fix].shape[0]:  # the texels pack found derived wrongly
+            at, value = np.asarray(store.group[fix][...], np.int64).T
+            face[at] = value
+        return face.reshape(-1, S, S)
     else:
         face = np.asarray(store._a("patches/texel_face"), np.int64)
         ok = face >= 0

@@ -14,6 +14,7 @@ from lightdome.stores.btf import (
     APPEARANCE_ARRAYS,
     DERIVE_TOLERANCE,
     DERIVED,
+    FIX_SUFFIX,
     GEOMETRY_ARRAYS,
     OFFSET_SUFFIX,
     SCALE_SUFFIX,
@@ -28,6 +29,8 @@ from lightdome.stores.btf import (
     quantise,
     quantise_affine,
 )
+
+FIX_MAX_FRACTION = 0.02  # texel faces listed as exceptions at most (beyond that the array is kept)
 
 
 def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, derive: bool = True,
@@ -77,23 +80,20 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
         q, sc, off = new[n]
         old = g[n]
         chunks, fill = packed_chunks(tuple(old.chunks), q), old.fill_value
+        # written through the arrays create_array returns: the group's consolidated metadata (a packed
+        # store packed again) still describes the old ones
         g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=fill,
-                       compressors=packed_codec(level, best_shuffle(q, level, chunks[0])), overwrite=True)
-        g[n][...] = q
+                       compressors=packed_codec(level, best_shuffle(q, level, chunks[0])), overwrite=True)[...] = q
         sname = n + SCALE_SUFFIX
         if sc is not None:
             g.create_array(sname, shape=sc.shape, chunks=(min(chunks[0], sc.shape[0]),) + sc.shape[1:],
-                           dtype=sc.dtype,
-                           fill_value=0, compressors=packed_codec(level), overwrite=True)
-            g[sname][...] = sc
+                           dtype=sc.dtype, fill_value=0, compressors=packed_codec(level), overwrite=True)[...] = sc
         elif sname in g:
             del g[sname]
         oname = n + OFFSET_SUFFIX
         if off is not None:
             g.create_array(oname, shape=off.shape, chunks=(min(chunks[0], off.shape[0]),) + off.shape[1:],
-                           dtype="float32",
-                           fill_value=0, compressors=packed_codec(level), overwrite=True)
-            g[oname][...] = off
+                           dtype="float32", fill_value=0, compressors=packed_codec(level), overwrite=True)[...] = off
         elif oname in g:
             del g[oname]
         record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {}),
@@ -128,8 +128,32 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
                        compressors=packed_codec(level), overwrite=True)
         g["mesh/vertex_normals"].attrs.update(derived=DERIVED["mesh/vertex_normals"], smoothing_mm=float(radius))
         store.__dict__.pop("_derived_cache", None)
-    face0 = np.asarray(g["patches/texel_face"][...]) if "patches/texel_face" in g else None
+    # the faces as a reader gets them (derived, in a store packed before)
+    face0 = np.asarray(store._a("patches/texel_face")) if "patches/texel_face" in g else None
     ok = face0 >= 0 if face0 is not None else None
+
+    def face_distances(new, old):
+        """(P, S, S): the distance between a texel's points on its derived and its stored face (0 where they
+        are the same face, inf where only one of them is a face)."""
+        out = np.where((new >= 0) != (old >= 0), np.inf, 0.0)
+        differ = (new >= 0) & (old >= 0) & (new != old)
+        if differ.any():
+            verts = np.asarray(store._a("mesh/vertices"), np.float64)
+            faces = np.asarray(store._a("mesh/faces"), np.int64)
+            grid = grid_points(store._a("patches/uv_origin"), store._a("patches/uv_axes"), store.patch_size)
+            x = grid[differ]
+            pts = []
+            for f in (new[differ].astype(np.int64), old[differ].astype(np.int64)):
+                tri = verts[faces[f]]
+                pts.append(np.einsum("nk,nkj->nj", closest_barycentric(x, tri), tri))
+            out[differ] = np.linalg.norm(pts[0] - pts[1], axis=1)
+        return out
+
+    def fix_of(new, old):
+        """Texels whose derived face is not the stored one: few (ties at ridges that the closest-point
+        query decides differently), listed in the fix array, so the derived faces are the stored ones."""
+        differ = np.asarray(new) != np.asarray(old)
+        return differ if differ.sum() <= FIX_MAX_FRACTION * differ.size else np.zeros_like(differ)
 
     def unit(a):  # θ, φ (degrees) pairs → unit vectors
         t, p = np.radians(a[..., 0::2]), np.radians(a[..., 1::2])
@@ -139,21 +163,8 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
         new, old = np.asarray(new, np.float64), np.asarray(old, np.float64)
         if name == "samples/dirs":
             return float(np.degrees(np.arccos(np.clip(np.sum(unit(new) * unit(old), -1), -1, 1))).max())
-        if name == "patches/texel_face":  # the same texels on the surface, each on the same point
-            if not np.array_equal(new >= 0, ok):
-                return float("inf")
-            verts = np.asarray(store._a("mesh/vertices"), np.float64)
-            faces = np.asarray(store._a("mesh/faces"), np.int64)
-            differ = ok & (new != old)
-            if not differ.any():
-                return 0.0
-            grid = grid_points(store._a("patches/uv_origin"), store._a("patches/uv_axes"), store.patch_size)
-            x = grid[differ]
-            pts = []
-            for f in (new[differ].astype(np.int64), old[differ].astype(np.int64)):
-                tri = verts[faces[f]]
-                pts.append(np.einsum("nk,nkj->nj", closest_barycentric(x, tri), tri))
-            return float(np.linalg.norm(pts[0] - pts[1], axis=1).max())
+        if name == "patches/texel_face":  # the same point on the surface, texels the fix list corrects aside
+            return float(face_distances(new, old)[~fix_of(new, old)].max(initial=0.0))
         sel = ok
         if name == "patches/texel_bary":  # the same face: the same barycentrics
             sel = ok & (np.asarray(store._a("patches/texel_face")) == face0)
@@ -178,8 +189,13 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
             write(name)
             store.__dict__.pop("_derived_cache", None)  # derived from what was just written
             continue
+        fix = name + FIX_SUFFIX
+        if fix in g:  # an earlier packing's: the derivation is judged on its own
+            del g[fix]
+            store.__dict__.pop("_derived_cache", None)
         try:
-            err = error(name, store._derived(name), data[name])
+            derived = store._derived(name)
+            err = error(name, derived, data[name])
         except Exception:  # something to derive from is not as documented: keep the array
             err = float("inf")
         errors[name] = round(err, 6)
@@ -187,6 +203,16 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
             write(name)
             store.__dict__.pop("_derived_cache", None)
             continue
+        if name == "patches/texel_face":
+            stored_face = np.asarray(data[name]).astype(np.int32)
+            at = np.flatnonzero(fix_of(np.asarray(derived), stored_face).reshape(-1))
+            if at.size:
+                pairs = np.stack([at, stored_face.reshape(-1)[at]], 1).astype(np.int32)
+                g.create_array(fix, shape=pairs.shape, chunks=pairs.shape, dtype="int32", fill_value=0,
+                               compressors=packed_codec(level, best_shuffle(pairs, level)),
+                               overwrite=True)[...] = pairs
+                store.__dict__.pop("_derived_cache", None)
+            errors[name + "_fixed_texels"] = int(at.size)
         old = g[name]
         shape, chunks, dtype, fill = old.shape, old.chunks, old.dtype, old.fill_value
         g.create_array(name, shape=shape, chunks=chunks, dtype=dtype, fill_value=fill,

@@ -20,6 +20,8 @@ GEOMETRY_ARRAYS = ("mesh/vertices", "mesh/faces", "mesh/face_patch", "mesh/verte
                    "patches/texel_position", "patches/texel_normal", "patches/texel_inside", "patches/frame",
                    "patches/centre", "samples/camera_position", "samples/lamp_position")
 SCALE_SUFFIX, OFFSET_SUFFIX = "_scale", "_offset"
+# a derived array's exceptions (patches/texel_face_fix: flat texel index, face), counted with it
+FIX_SUFFIX = "_fix"
 
 # storage of the arrays a renderer reads (``BTFStore.pack``, docs/stores.md "Storage"): array → (dtype,
 # axes a quantisation scale is computed over (the scale is shared along them), None: a plain cast).
