@@ -319,56 +319,41 @@ def test_renders_need_the_token_when_the_service_has_one(stores_dir):
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
 
 
-def _old_quality_pictures(store_url: str) -> dict:
-    """The gateway's former ``lightdome.web.quality.quality_pictures`` (plain zarr), the reference for the
-    render service's ``GET /v1/objects/{id}/quality``."""
-    import math
-
+def _expected_quality(store_url: str) -> dict:
+    """What ``GET /v1/objects/{id}/quality`` must answer for a store, from its arrays read with plain zarr and
+    the documented rules (docs/render.md): 20 equal bins of the used patches' RMS residual from 0 to the
+    next whole level (at least 1), counted here by bin index; the rank per patch; the cylindrical layout
+    (azimuth about +Y, height from the top); light and view directions of the valid samples binned on the
+    module's θ and φ edges."""
     import zarr
 
     from lightdome.render.quality import PHI_EDGES, THETA_EDGES
 
     g = zarr.open_group(store_url, mode="r", zarr_format=3)
-
-    def arr(name):
-        try:
-            return np.asarray(g[name][...])
-        except KeyError:
-            return None
-
-    def cov(theta, phi):
-        phi = (np.asarray(phi, float) + 180.0) % 360.0 - 180.0
-        counts, _, _ = np.histogram2d(np.clip(theta, 0, 90), phi, bins=[THETA_EDGES, PHI_EDGES])
-        return {"theta_edges": THETA_EDGES, "phi_edges": PHI_EDGES, "counts": counts.astype(int).tolist()}
-
+    have = {k for k, _ in g.members(max_depth=None)}
     out: dict = {"status": g.attrs.get("status")}
-    rank, n_valid, rms = arr("pca/rank"), arr("quality/n_valid_samples"), arr("quality/rms_error")
-    used = n_valid > 0 if n_valid is not None else None
-    if rms is not None:
-        vals = rms[used] if used is not None else rms
-        vals = vals[np.isfinite(vals)]
-        top = float(max(1.0, np.ceil(vals.max()))) if vals.size else 1.0
-        counts, edges = np.histogram(vals, bins=20, range=(0.0, top))
-        out["residual_histogram"] = {"edges": np.asarray(edges, float).round(3).tolist(), "counts": counts.tolist(),
+    rank = np.asarray(g["pca/rank"][...])
+    if "quality/rms_error" in have:
+        v = np.asarray(g["quality/rms_error"][...], float)[np.asarray(g["quality/n_valid_samples"][...]) > 0]
+        top = max(1.0, float(np.ceil(v.max())))
+        counts = np.bincount(np.minimum((v / (top / 20)).astype(int), 19), minlength=20)
+        out["residual_histogram"] = {"edges": np.linspace(0.0, top, 21).round(3).tolist(), "counts": counts.tolist(),
                                      "what": "RMS residual error per patch, 8-bit units"}
-    if rank is not None:
-        n = len(rank)
-        out["rank_per_patch"] = rank.astype(int).tolist()
-        centres = arr("patches/centre")
-        if centres is None or len(centres) != n or not np.isfinite(centres).all():
-            cols = max(1, math.ceil(math.sqrt(n)))
-            out["patch_layout"] = {"cols": cols, "rows": max(1, math.ceil(n / cols)),
-                                   "positions": [[i % cols, i // cols] for i in range(n)], "kind": "index"}
-        else:
-            az = (np.arctan2(centres[:, 0], centres[:, 2]) + np.pi) / (2 * np.pi)
-            y = centres[:, 1]
-            v = 1.0 - (y - y.min()) / (float(y.max() - y.min()) or 1.0)
-            out["patch_layout"] = {"uv": np.stack([np.clip(az, 0, 1), np.clip(v, 0, 1)], 1).round(4).tolist(),
-                                   "kind": "cylindrical"}
-    dirs, valid = arr("samples/dirs"), arr("samples/valid")
-    if dirs is not None and valid is not None:
-        d = dirs[valid.astype(bool)]
-        out["coverage"] = {"light": cov(d[:, 0], d[:, 1]), "view": cov(d[:, 2], d[:, 3])}
+    out["rank_per_patch"] = rank.astype(int).tolist()
+    c = np.asarray(g["patches/centre"][...])  # float32 as stored, like the service's layout
+    az = (np.arctan2(c[:, 0], c[:, 2]) + np.pi) / (2 * np.pi)
+    height = 1.0 - (c[:, 1] - c[:, 1].min()) / (float(np.ptp(c[:, 1])) or 1.0)
+    out["patch_layout"] = {"uv": np.stack([az, height], 1).clip(0, 1).round(4).tolist(), "kind": "cylindrical"}
+    d = np.asarray(g["samples/dirs"][...], float)[np.asarray(g["samples/valid"][...], bool)]
+
+    def binned(theta, phi):
+        i = np.clip(np.searchsorted(THETA_EDGES, np.clip(theta, 0, 90), side="right") - 1, 0, len(THETA_EDGES) - 2)
+        j = np.clip(np.searchsorted(PHI_EDGES, (phi + 180.0) % 360.0 - 180.0, side="right") - 1, 0, len(PHI_EDGES) - 2)
+        counts = np.zeros((len(THETA_EDGES) - 1, len(PHI_EDGES) - 1), int)
+        np.add.at(counts, (i, j), 1)
+        return {"theta_edges": THETA_EDGES, "phi_edges": PHI_EDGES, "counts": counts.tolist()}
+
+    out["coverage"] = {"light": binned(d[:, 0], d[:, 1]), "view": binned(d[:, 2], d[:, 3])}
     return out
 
 
@@ -393,13 +378,13 @@ def test_quality_pictures_of_a_store(stores_dir, tmp_path):
         r = c.get("/v1/objects/q/quality")
         assert r.status_code == 200, r.text
         got = r.json()
-        assert got == _old_quality_pictures(str(tmp_path / "q.zarr"))
+        assert got == _expected_quality(str(tmp_path / "q.zarr"))
         assert set(got) == {"status", "residual_histogram", "rank_per_patch", "patch_layout", "coverage"}
         assert sum(got["residual_histogram"]["counts"]) == P - len(range(0, P, 5))
         assert got["patch_layout"]["kind"] == "cylindrical" and len(got["rank_per_patch"]) == P
         # a store without the quality arrays: that part is left out, not null
         plain = c.get("/v1/objects/plain/quality").json()
-        assert "residual_histogram" not in plain and plain == _old_quality_pictures(str(tmp_path / "plain.zarr"))
+        assert "residual_histogram" not in plain and plain == _expected_quality(str(tmp_path / "plain.zarr"))
         r = c.get("/v1/objects/nothing-here/quality")
         assert r.status_code == 404 and "unknown object 'nothing-here'" in r.json()["detail"]
         r = c.get("/v1/objects/damaged/quality")
