@@ -96,10 +96,15 @@ def camera_position(camera_distance_mm: float) -> np.ndarray:
     return np.array([0.0, 0.0, float(camera_distance_mm)])
 
 
+def dot(a, b) -> np.ndarray:
+    """Dot products over the last axis of (..., 3) vectors (einsum: several times np.sum(a * b, -1))."""
+    return np.einsum("...i,...i->...", a, b)
+
+
 def normalize(v: np.ndarray, axis: int = -1, eps: float = 1e-12) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     if axis in (-1, v.ndim - 1):  # the usual case, (..., 3) vectors: einsum is several times np.linalg.norm
-        n = np.sqrt(np.einsum("...i,...i->...", v, v))[..., None]
+        n = np.sqrt(dot(v, v))[..., None]
     else:
         n = np.linalg.norm(v, axis=axis, keepdims=True)
     return v / np.maximum(n, eps)

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .conventions import normalize
+from .conventions import dot, normalize
 
 # ---- constants of the models (the compiled kernels read them from here) --------------------------------
 COUPLED_NORM = 1.0 / (1.0 - 0.5 ** 5) ** 2  # D = 1 facing lamp and camera, so kd keeps Lambert's meaning
@@ -383,7 +383,6 @@ def texel_phong_factors(position: np.ndarray, normal: np.ndarray, camera: np.nda
     The Phong terms of stores with ``attrs.phong_normals == "texel"`` (n·v for the coupled diffuse)."""
     v = normalize(np.asarray(camera, np.float64) - position)
     l = normalize(np.asarray(lamp, np.float64) - position)  # noqa: E741
-    dot = lambda a, b: np.einsum("...i,...i->...", a, b)  # noqa: E731
     nv = dot(normal, v)
     return (*phong_factors_from_cosines(dot(normal, l), nv, dot(l, v)), nv)
 
@@ -393,16 +392,12 @@ def view_cosines(dirs: np.ndarray) -> np.ndarray:
     return np.cos(np.deg2rad(np.asarray(dirs, np.float64)[..., 2]))
 
 
-def _dot(a, b) -> np.ndarray:
-    return np.einsum("...i,...i->...", a, b)
-
-
 def tangent_axes(n, t) -> tuple[np.ndarray, np.ndarray]:
     """(t', b') for unit normals ``n`` and a tangent reference ``t`` (…, 3) (the patch frame's t):
     t' = unit(t − (t·n) n), b' = n × t'."""
     n = np.asarray(n, np.float64)
     t = np.asarray(t, np.float64)
-    tp = normalize(t - _dot(t, n)[..., None] * n)
+    tp = normalize(t - dot(t, n)[..., None] * n)
     return tp, np.cross(n, tp)
 
 
@@ -413,7 +408,7 @@ def half_vector_terms(l, v, n, t, axes: tuple[np.ndarray, np.ndarray] | None = N
     :func:`tangent_axes` (n, t), when many directions meet the same normals."""
     h = normalize(np.asarray(l, np.float64) + np.asarray(v, np.float64))
     tp, bp = tangent_axes(n, t) if axes is None else axes
-    return _dot(np.asarray(n, np.float64), h), _dot(tp, h), _dot(bp, h)
+    return dot(np.asarray(n, np.float64), h), dot(tp, h), dot(bp, h)
 
 
 def local_half_vector(dirs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

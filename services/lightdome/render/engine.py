@@ -28,7 +28,7 @@ import numpy as np
 
 from lightdome.core import interp, reflectance, shading
 from lightdome.core.camera import PinholeCamera
-from lightdome.core.conventions import normalize
+from lightdome.core.conventions import dot, normalize
 from lightdome.core.deform import deform_points
 from lightdome.models.render_request import RenderRequest
 from lightdome.stores.raycast import raycast_scene
@@ -112,10 +112,6 @@ def _coefficient_weights(data: BTFData, scheme: str, vis: np.ndarray, query: np.
         cache = data.delaunay()
         return interp.barycentric_weights(samples, valid, query, [cache.get(int(p)) for p in vis])
     return interp.shepard_weights(samples, valid, query)
-
-
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("...i,...i->...", a, b)
 
 
 def _shadow_mask(scene, rays: np.ndarray, kind: np.ndarray) -> np.ndarray:
@@ -202,7 +198,7 @@ def render(data: BTFData, req: RenderRequest, rasterizer: Rasterizer) -> RenderR
     if off.any():  # faces straddling a patch border: the nearest texel's patch instead, and its side
         p_alt, ij_alt = _nearest_texel(data, x_obj[off])
         p[off], ij[off] = p_alt, ij_alt
-        back_alt = (_dot(fn2[off], d[off]) > 0) & (_dot(geo.frames[p_alt, 2], d[off]) > 0)
+        back_alt = (dot(fn2[off], d[off]) > 0) & (dot(geo.frames[p_alt, 2], d[off]) > 0)
         flags[off] = (flags[off] & ~np.uint8(kernels.BACK)) | np.where(back_alt, kernels.BACK, 0).astype(np.uint8)
     back = (flags & kernels.BACK) != 0
     timings["lookup"] = time.perf_counter() - t
