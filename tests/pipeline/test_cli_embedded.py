@@ -23,15 +23,39 @@ def _exe() -> str:
     return shutil.which("lightdome", path=str(Path(sys.executable).parent)) or "lightdome"
 
 
+@pytest.fixture(scope="module", autouse=True)
+def lonely_job(synth_capture, tmp_path_factory):
+    """``lightdome process`` on the embedded SQLite broker with no worker anywhere (prefix ``lonely``, a data
+    folder of its own): it waits, idle, until its --timeout, so it is started with the module's first test
+    and runs beside the others (it shares no file, port or queue with them);
+    :func:`test_a_job_no_worker_takes_says_how_to_start_one` checks what it did."""
+    from lightdome.pipeline.cli import NO_WORKER_HINT_S
+
+    tmp = tmp_path_factory.mktemp("lonely")
+    env = {k: v for k, v in os.environ.items() if k not in ("LIGHTDOME_REDIS_URL", "LIGHTDOME_BROKER_URL")}
+    env.update(LIGHTDOME_DATA_DIR=str(tmp / "data"), LIGHTDOME_PREFIX="lonely", COLUMNS="200")
+    with open(tmp / "stdout", "w+") as stdout, open(tmp / "stderr", "w+") as stderr:
+        proc = subprocess.Popen([_exe(), "process", synth_capture["capture"], "--scan", synth_capture["scan"],
+                                 "--params", json.dumps(SMALL), "--out", str(tmp / "o.zarr"),
+                                 "--timeout", str(NO_WORKER_HINT_S + 3)], env=env, stdout=stdout,
+                                stderr=stderr, stdin=subprocess.DEVNULL, text=True, cwd=REPO)
+        try:
+            yield {"proc": proc, "stdout": tmp / "stdout", "stderr": tmp / "stderr"}
+        finally:
+            stop_process(proc, timeout=5)
+
+
 @pytest.mark.slow
 def test_process_eager_and_embedded_broker_agree(synth_capture, tmp_path, artifacts_dir):
     env = {k: v for k, v in os.environ.items() if k not in ("LIGHTDOME_REDIS_URL", "LIGHTDOME_BROKER_URL")}
     env.update(LIGHTDOME_DATA_DIR=str(tmp_path / "data"), LIGHTDOME_PREFIX="embedded", OMP_NUM_THREADS="1",
                OPENBLAS_NUM_THREADS="1")
     args = [synth_capture["capture"], "--scan", synth_capture["scan"], "--params", json.dumps(SMALL)]
-    eager = subprocess.run([_exe(), "process", *args, "--out", str(tmp_path / "eager.zarr"), "--eager"],
-                           env=env, capture_output=True, text=True, timeout=200, cwd=REPO)
-    assert eager.returncode == 0, eager.stderr
+    # the eager run needs no broker or worker: it runs beside the worker's start and the queued job
+    eager_log = open(tmp_path / "eager.log", "w+")
+    eager = subprocess.Popen([_exe(), "process", *args, "--out", str(tmp_path / "eager.zarr"), "--eager"],
+                             env=env, stdout=eager_log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             cwd=REPO)
     log = open(artifacts_dir / "embedded-worker.log", "wb")
     worker = subprocess.Popen([_exe(), "worker", "--concurrency", "1"], env=env, stdout=log,
                               stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
@@ -40,9 +64,13 @@ def test_process_eager_and_embedded_broker_agree(synth_capture, tmp_path, artifa
                                  "--timeout", "200"], env=env, capture_output=True, text=True, timeout=240,
                                 cwd=REPO)
         assert queued.returncode == 0, queued.stdout + queued.stderr
+        eager.wait(timeout=200)
+        assert eager.returncode == 0, (tmp_path / "eager.log").read_text()
     finally:
+        stop_process(eager)
         stop_process(worker, timeout=15, group=True)
         log.close()
+        eager_log.close()
     assert (tmp_path / "data" / "broker.sqlite").exists()  # the embedded broker really carried it
     q = BTFStore.open(str(tmp_path / "queued.zarr")).quality
     assert q["images_per_patch"]["total"] > 2
@@ -52,19 +80,14 @@ def test_process_eager_and_embedded_broker_agree(synth_capture, tmp_path, artifa
         np.testing.assert_array_equal(np.asarray(a[name][...]), np.asarray(b[name][...]), err_msg=name)
 
 
-def test_a_job_no_worker_takes_says_how_to_start_one(synth_capture, tmp_path):
+def test_a_job_no_worker_takes_says_how_to_start_one(lonely_job):
     """With no broker configured the job goes to the embedded SQLite broker; with no worker there it would
     wait silently until --timeout: after NO_WORKER_HINT_S it says where it waits and what to start."""
-    from lightdome.pipeline.cli import NO_WORKER_HINT_S
-
-    env = {k: v for k, v in os.environ.items() if k not in ("LIGHTDOME_REDIS_URL", "LIGHTDOME_BROKER_URL")}
-    env.update(LIGHTDOME_DATA_DIR=str(tmp_path / "data"), LIGHTDOME_PREFIX="lonely", COLUMNS="200")
-    r = subprocess.run([_exe(), "process", synth_capture["capture"], "--scan", synth_capture["scan"],
-                        "--params", json.dumps(SMALL), "--out", str(tmp_path / "o.zarr"),
-                        "--timeout", str(NO_WORKER_HINT_S + 3)], env=env, capture_output=True, text=True,
-                       timeout=120, cwd=REPO)
-    assert r.returncode == 3, r.stdout + r.stderr  # timed out following the job
-    text = " ".join((r.stdout + r.stderr).split())
+    proc = lonely_job["proc"]
+    proc.wait(timeout=120)
+    stdout, stderr = lonely_job["stdout"].read_text(), lonely_job["stderr"].read_text()
+    assert proc.returncode == 3, stdout + stderr  # timed out following the job
+    text = " ".join((stdout + stderr).split())
     assert "still queued" in text and "embedded SQLite broker" in text, text
     assert "lightdome worker --prefix lonely" in text and "--eager" in text, text
 
