@@ -20,7 +20,8 @@ blocks are slowed by ``fault_delay_s`` so both are mid-block), and with the chor
 
 The job must then succeed on the replacement alone, with ``a`` still cut off (a lab cannot count on a
 partition healing in time), and its store must equal array for array a one-host run of the same capture
-(``run_inline`` in the test's process, from the same S3 capture to another S3 store). Then the partition
+(``run_inline`` in the test's process, from the same S3 capture to another S3 store, on a thread while the
+cluster's job runs). Then the partition
 heals, as partitions do: ``a``'s link comes back and its stale block ends (its S3 call fails: the task is
 ignored as over, or retried and the retried copy skipped as already done). The finished job must stay
 succeeded and its store (on S3 written in place: ``out`` itself) keep ``status: success`` and the same
@@ -45,6 +46,7 @@ import subprocess
 import sys
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -60,6 +62,7 @@ S3_PORT = 5000
 CREDENTIALS = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}
 VISIBILITY_TIMEOUT = 6  # s: a dead or cut-off worker's block comes back this long after its last renewal
 BLOCK_DELAY = 3.0  # s of sleep at the start of every block of the cluster's job: time to act mid-block
+PARAMS = {**SMALL, "block_size": 16}  # three blocks: one for each worker host, one left for the replacement
 TOKEN = "cluster-test-token"
 
 
@@ -286,14 +289,18 @@ def test_job_survives_a_host_cut_off_and_a_worker_killed_and_equals_a_one_host_r
     out, reference = f"s3://{bucket}/objects/blob.zarr", f"s3://{bucket}/objects/blob-one-host.zarr"
 
     prefix = f"ldcluster-{lab.tag}"
-    with _logs_on_failure(lab):
+    # the same capture on one host, in this process, from S3 to S3: run beside the cluster's job (which
+    # spends most of its time on one core, or asleep in its blocks), compared with its store at the end
+    spec = JobRequest(capture=capture, scan=scan, out=reference, params=PipelineParams(**PARAMS)).model_dump()
+    with _logs_on_failure(lab), ThreadPoolExecutor(1) as pool:
+        one_host = pool.submit(stages.run_inline, spec)
         wa, wb = _worker(lab, "a", "wa", prefix), _worker(lab, "b", "wb", prefix)
         _ready(wa, wb)
         settings = PipelineSettings(redis_url=lab.redis_url, prefix=prefix, token=TOKEN)
         api = TestClient(create_app(settings))
         auth = {"Authorization": f"Bearer {TOKEN}"}
         r = api.post("/v1/jobs", headers=auth, json={"capture": capture, "scan": scan, "out": out,
-                                                    "params": {**SMALL, "fault_delay_s": BLOCK_DELAY}})
+                                                    "params": {**PARAMS, "fault_delay_s": BLOCK_DELAY}})
         assert r.status_code == 202, r.text
         job_id = r.json()["id"]
 
@@ -325,9 +332,7 @@ def test_job_survives_a_host_cut_off_and_a_worker_killed_and_equals_a_one_host_r
 
         st = api.get(f"/v1/jobs/{job_id}", headers=auth).json()
         assert st["blocks_done"] == st["n_blocks"]
-        # the same capture on one host, in this process, from S3 to S3
-        spec = JobRequest(capture=capture, scan=scan, out=reference, params=PipelineParams(**SMALL)).model_dump()
-        stages.run_inline(spec)
+        one_host.result()
         import zarr
 
         assert zarr.open_group(out, mode="r").attrs["status"] == "success"
