@@ -39,6 +39,20 @@ def inline_store(synth_capture, tmp_path_factory) -> str:
     return out
 
 
+@pytest.fixture(scope="session")
+def packed_store(synth_capture, tmp_path_factory) -> str:
+    """The shared synthetic capture processed in-process with ``SMALL`` and otherwise the defaults: the
+    store comes out packed (read by the interop tests, and the reference of the capture's-own-scan job)."""
+    from lightdome.models.jobs import JobRequest, PipelineParams
+    from lightdome.pipeline import stages
+
+    out = str(tmp_path_factory.mktemp("packed") / "packed.zarr")
+    spec = JobRequest(capture=synth_capture["capture"], scan=synth_capture["scan"], out=out,
+                      params=PipelineParams(**SMALL)).model_dump()
+    stages.run_inline(spec)
+    return out
+
+
 class Worker:
     """A real ``lightdome worker`` subprocess in its own process group (so a test can SIGKILL it all)."""
 

@@ -8,7 +8,6 @@ import sys
 import textwrap
 
 import numpy as np
-import pytest
 
 from lightdome.stores.btf import BTFStore
 
@@ -72,21 +71,6 @@ SCRIPT = textwrap.dedent('''
     print(json.dumps({"m": m, "texture": I.tolist(), "mode": mode,
                       "lightdome_imported": "lightdome" in sys.modules}))
 ''')
-
-
-@pytest.fixture(scope="module")
-def packed_store(synth_capture, tmp_path_factory) -> str:
-    """The shared synthetic capture processed with the defaults: the store comes out packed."""
-    from lightdome.models.jobs import JobRequest, PipelineParams
-    from lightdome.pipeline import stages
-
-    from .conftest import SMALL
-
-    out = str(tmp_path_factory.mktemp("packed") / "packed.zarr")
-    spec = JobRequest(capture=synth_capture["capture"], scan=synth_capture["scan"], out=out,
-                      params=PipelineParams(**SMALL)).model_dump()
-    stages.run_inline(spec)
-    return out
 
 
 PACKED_SCRIPT = textwrap.dedent('''

@@ -130,9 +130,11 @@ def test_bad_input_fails_with_a_clear_reason_and_leaves_the_capture(synth_captur
                         "params": PipelineParams().model_dump()})
 
 
-def test_a_job_without_a_scan_file_takes_the_captures_own_scan_and_its_truth(synth_capture, tmp_path):
+def test_a_job_without_a_scan_file_takes_the_captures_own_scan_and_its_truth(synth_capture, packed_store,
+                                                                             tmp_path):
     """``scan`` null: the range scan the session took (the capture's ``scan_ply``) and its truth (the
-    capture's attribute ``scan_truth``) give the store the same scan given as a file with its sidecar does."""
+    capture's attribute ``scan_truth``) give the store the same scan given as a file with its sidecar does
+    (``packed_store``: the same capture, without the scan array, and the same params)."""
     import json
 
     from lightdome.stores.btf import BTFStore
@@ -144,10 +146,8 @@ def test_a_job_without_a_scan_file_takes_the_captures_own_scan_and_its_truth(syn
     truth = json.loads(Path(synth_capture["truth"]).read_text())
     CaptureStore.open(str(cap), mode="r+").write_scan(scan, truth)
     assert CaptureStore.open(str(cap)).attrs["scan_truth"] == truth
-    own, given = tmp_path / "own.zarr", tmp_path / "given.zarr"
+    own, given = tmp_path / "own.zarr", packed_store
     stages.run_inline(JobRequest(capture=str(cap), scan=None, out=str(own),
-                                 params=PipelineParams(**SMALL)).model_dump())
-    stages.run_inline(JobRequest(capture=str(cap), scan=synth_capture["scan"], out=str(given),
                                  params=PipelineParams(**SMALL)).model_dump())
     assert_same_arrays(str(own), str(given))
     a, b = BTFStore.open(str(own)).quality["alignment"], BTFStore.open(str(given)).quality["alignment"]
