@@ -92,3 +92,70 @@ def test_texel_faces_that_derive_differently_are_listed_not_all_kept(inline_stor
         fix = np.asarray(packed.group["patches/texel_face_fix"][...])
         assert set(moved) <= set(fix[:, 0].tolist())
         assert packed.byte_counts()["arrays"]["patches/texel_face_fix"] > 0  # counted as the renderer's
+
+
+def _with_sliver_texel(inline_store, url, delta):
+    """A copy of ``inline_store`` where one texel sits on a sliver face (2 mm long, 0.05 mm wide, in the
+    tangent plane through the texel's point) with stored barycentrics ``delta`` apart from the closest
+    point's along the sliver's short side (a shift of 0.05 mm × delta on the surface). Returns the texel's
+    flat index and the point its stored barycentrics give."""
+    from lightdome.stores.derived import closest_barycentric, grid_points
+
+    shutil.copytree(inline_store, url)
+    st = BTFStore.open(url, "r+")
+    g = st.group
+    face = np.asarray(g["patches/texel_face"][...])
+    bary = np.asarray(g["patches/texel_bary"][...], np.float64)
+    pos = np.asarray(g["patches/texel_position"][...], np.float64)
+    verts = np.asarray(g["mesh/vertices"][...], np.float64)
+    faces = np.asarray(g["mesh/faces"][...])
+    t = int(np.flatnonzero(face.reshape(-1) >= 0)[0])
+    x = pos.reshape(-1, 3)[t]
+    a, b, c = verts[faces[face.reshape(-1)[t]]]
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n)
+    e = (b - a) / np.linalg.norm(b - a)
+    w = np.cross(n, e)
+    sliver = np.stack([x - e, x + e, x + 0.05 * w])
+    new_faces = np.concatenate([faces, [len(verts) + np.arange(3)]]).astype(faces.dtype)
+    st.write_array("mesh/vertices", np.concatenate([verts, sliver]).astype(np.float32))
+    st.write_array("mesh/faces", new_faces)
+    grid = grid_points(g["patches/uv_origin"][...], g["patches/uv_axes"][...], st.patch_size).reshape(-1, 3)
+    exact = closest_barycentric(grid[t][None], sliver[None].astype(np.float32).astype(np.float64))[0]
+    stored = exact + delta * np.array([-0.5, -0.5, 1.0])
+    face.reshape(-1)[t] = len(new_faces) - 1
+    bary.reshape(-1, 3)[t] = stored
+    point = stored @ sliver
+    pos.reshape(-1, 3)[t] = point
+    g["patches/texel_face"][...] = face
+    g["patches/texel_bary"][...] = bary.astype(np.float32)
+    g["patches/texel_position"][...] = pos.astype(np.float32)
+    return t, point, sliver
+
+
+def test_barycentrics_are_judged_by_the_point_they_give_not_on_a_sliver_face_by_themselves(inline_store,
+                                                                                          tmp_path):
+    """On a sliver face barycentrics are ill-conditioned: 3e-3 apart there is 0.15 µm on the surface, and
+    such a texel must not keep the whole array (one of 320,723 texels kept 1.5 MB on the dog's store); a
+    shift a reader would see (3e-3 on a 2 mm face, 6 µm) still keeps it."""
+    url = str(tmp_path / "sliver.zarr")
+    t, point, sliver = _with_sliver_texel(inline_store, url, 3e-3)
+    storage = BTFStore.open(url, "r+").pack()
+    assert "patches/texel_bary" in storage["derived"], storage["derive_errors"]
+    assert storage["derive_errors"]["patches/texel_bary"] < 1e-3  # mm
+    packed = BTFStore.open(url)
+    assert not packed.group["patches/texel_bary"].nchunks_initialized
+    got = np.asarray(packed._a("patches/texel_bary"), np.float64).reshape(-1, 3)[t]
+    assert np.linalg.norm(got @ sliver - point) < 1e-3
+
+    far = str(tmp_path / "moved.zarr")
+    shutil.copytree(inline_store, far)
+    st = BTFStore.open(far, "r+")
+    face = np.asarray(st.group["patches/texel_face"][...])
+    bary = np.asarray(st.group["patches/texel_bary"][...], np.float64)
+    t = int(np.flatnonzero(face.reshape(-1) >= 0)[0])
+    bary.reshape(-1, 3)[t] += 3e-3 * np.array([-0.5, -0.5, 1.0])  # a point moved across an ordinary face
+    st.group["patches/texel_bary"][...] = bary.astype(np.float32)
+    storage = BTFStore.open(far, "r+").pack()
+    assert "patches/texel_bary" not in storage["derived"]
+    assert storage["derive_errors"]["patches/texel_bary"] > 1e-3

@@ -30,8 +30,10 @@ DERIVED = {
 }
 # how close a derived array must come to the stored one for pack to drop its chunks
 # (face: the distance between the texel's points on either face, where they differ; bary: where they do not)
+# mm on the surface (faces: between the points on a derived and a stored face that differ; barycentrics:
+# between the points they give on the same face), mm, degrees, degrees
 DERIVE_TOLERANCE = {"patches/texel_face": 0.05, "patches/texel_bary": 1e-3, "patches/texel_position": 0.05,
-                    "patches/texel_normal": 0.2, "samples/dirs": 0.05}  # mm, barycentric, mm, degrees, degrees
+                    "patches/texel_normal": 0.2, "samples/dirs": 0.05}
 
 
 def grid_points(uv_origin: np.ndarray, uv_axes: np.ndarray, S: int) -> np.ndarray:

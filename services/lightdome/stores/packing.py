@@ -149,6 +149,16 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
             out[differ] = np.linalg.norm(pts[0] - pts[1], axis=1)
         return out
 
+    def bary_distances(new, old, face):
+        """(n,) mm between the points two barycentrics give on the same faces: what a reader gets from them.
+        Barycentrics themselves are ill-conditioned on sliver faces (a 0.05 mm edge on the dog's scan: 3e-3
+        apart in barycentrics for 0.2 µm on the surface), so they are not compared directly."""
+        if not len(face):
+            return np.zeros(0)
+        tri = np.asarray(store._a("mesh/vertices"), np.float64)[np.asarray(store._a("mesh/faces"), np.int64)[
+            np.asarray(face, np.int64)]]
+        return np.linalg.norm(np.einsum("nk,nkj->nj", new - old, tri), axis=1)
+
     def fix_of(new, old):
         """Texels whose derived face is not the stored one: few (ties at ridges that the closest-point
         query decides differently), listed in the fix array, so the derived faces are the stored ones."""
@@ -166,8 +176,9 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
         if name == "patches/texel_face":  # the same point on the surface, texels the fix list corrects aside
             return float(face_distances(new, old)[~fix_of(new, old)].max(initial=0.0))
         sel = ok
-        if name == "patches/texel_bary":  # the same face: the same barycentrics
+        if name == "patches/texel_bary":  # the same face: the same point on it
             sel = ok & (np.asarray(store._a("patches/texel_face")) == face0)
+            return float(bary_distances(new[sel], old[sel], face0[sel]).max(initial=0.0))
         new, old = new[sel], old[sel]
         if name == "patches/texel_normal":
             return float(np.degrees(np.arccos(np.clip(np.sum(new * old, -1), -1, 1))).max())
