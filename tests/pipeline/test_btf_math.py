@@ -302,3 +302,37 @@ def test_a_clipped_ggx_highlight_is_fitted_as_a_lower_bound():
     uncensored = btf.compress_block(Y, W, valid, dirs, max_rank=4, lobes=("phong", "aniso", "ggx"),
                                     terms=tuple(per_texel))[0]
     assert uncensored.p != 0.2 or uncensored.lobe != got.lobe
+
+
+@pytest.mark.parametrize("ks_per", ["texel", "patch"])
+def test_a_texel_seen_only_at_grazing_takes_its_kd_mostly_from_its_patch(ks_per):
+    """A texel observed once, at n·l = 0.1 (the dog's feet over the platform's rim), with 60 levels its
+    Lambert term cannot explain (sheen) would get kd = 600: a white blob in every render from the front.
+    With the prior (``kd_support``, the job's default 0.25) it takes mostly its patch's typical kd; with
+    ks per texel, the texels seen well keep exactly their own."""
+    rng = np.random.default_rng(11)
+    M, T, C = 30, 8, 3
+    dirs = np.stack([rng.uniform(0, 50, M), rng.uniform(-180, 180, M), rng.uniform(0, 50, M),
+                     rng.uniform(-180, 180, M)], -1)
+    grazing = 7
+    dirs[grazing] = [np.degrees(np.arccos(0.1)), 0.0, 30.0, 180.0]
+    kd = rng.uniform(80, 160, (T, C))
+    Y = btf.phong_eval(kd, np.zeros((T, C)), 8.0, dirs)
+    Y[grazing, 0] = 60.0
+    W = np.ones((M, T), bool)
+    W[:, 0] = False
+    W[grazing, 0] = True
+
+    def fit(support):
+        return btf.compress_patch(Y, W, np.ones(M, bool), dirs, exponents=(8.0,), ks_per=ks_per,
+                                  kd_support=support)
+
+    alone, prior = fit(0.0), fit(0.25)
+    np.testing.assert_allclose(alone.kd[0], 600.0, rtol=1e-6)  # y / n·l
+    typical = np.median(kd[1:], axis=0)
+    # ridge towards the patch: (0.1² · 600 + (0.25 − 0.1²) · typical) / 0.25
+    np.testing.assert_allclose(prior.kd[0], (0.01 * 600 + 0.24 * typical) / 0.25, rtol=1e-3)
+    assert prior.kd[0].max() < 200
+    if ks_per == "texel":
+        np.testing.assert_allclose(prior.kd[1:], alone.kd[1:], rtol=1e-9)
+        np.testing.assert_allclose(prior.kd[1:], kd[1:], rtol=1e-6)

@@ -138,19 +138,49 @@ class FitSums:
     say: np.ndarray  # (B, T, C) Σ_m y·nl
 
     @classmethod
-    def of(cls, Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray) -> FitSums:
+    def of(cls, Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray, kd_support=0.0) -> FitSums:
+        """``kd_support`` (scalar or (B,)): see :func:`kd_prior`; 0 fits every texel's kd on its own."""
         Yt = np.asarray(Yt, dtype=np.float64)
         Wb = np.asarray(Wt, dtype=bool)
         # W is 0/1, so with the unobserved entries zeroed in the factors every weighted sum is a plain one
         Yw = Yt * Wb[:, :, None, :]
         nlw = np.multiply(nlt, Wb)
-        return cls(Wb, Yw, np.einsum("btcm,btcm->btc", Yw, Yw), nlw, np.einsum("btm,btm->bt", nlw, nlw),
-                   np.einsum("btcm,btm->btc", Yw, nlw))
+        yy = np.einsum("btcm,btcm->btc", Yw, Yw)
+        saa = np.einsum("btm,btm->bt", nlw, nlw)
+        say = np.einsum("btcm,btm->btc", Yw, nlw)
+        if np.any(np.asarray(kd_support) > 0):
+            yy, saa, say = kd_prior(yy, saa, say, Wb.any(axis=2), kd_support)
+        return cls(Wb, Yw, yy, nlw, saa, say)
+
+
+def kd_prior(yy: np.ndarray, saa: np.ndarray, say: np.ndarray, observed: np.ndarray, support) -> tuple:
+    """The sums with a prior on kd for texels whose diffuse regressor was seen too little to fix it.
+
+    A texel observed only at grazing angles (n·l of 0.1 in one or two samples: the feet of the stuffed dog,
+    seen over the platform's rim) gets kd = y / (n·l) from almost nothing: up to 4× white there, a white
+    blob in every render from the front. A texel with Σ (n·l·D)² = ``saa`` below ``support`` (per patch,
+    (B,) or scalar: in units of the regressor's own square, so 0.25 is one sample at n·l = ½) gets a
+    pseudo-observation of weight ``support − saa`` at its patch's typical kd — the median over the patch's
+    texels that reached the support (the pooled y·n·l / (n·l)² of all its texels where none did). That is
+    ridge regression towards the patch: a well-seen texel is untouched, a barely seen one takes mostly the
+    patch's kd, and every candidate fit built on these sums (both coefficients, ks shared or not, each lobe)
+    sees the same prior. Unobserved texels (``observed`` False) get none (``fill`` gives them a look)."""
+    support = np.broadcast_to(np.asarray(support, np.float64), saa.shape[:1])[:, None]  # (B, 1)
+    lam = np.where(observed, np.maximum(support - saa, 0.0), 0.0)  # (B, T)
+    if not lam.any():
+        return yy, saa, say
+    est = say / np.where(saa > 1e-12, saa, 1.0)[..., None]  # (B, T, C) each texel's own kd
+    typical = say.sum(axis=1) / np.maximum(saa.sum(axis=1), 1e-12)[:, None]  # (B, C) pooled
+    good = observed & (saa >= support)
+    for b in np.flatnonzero(good.any(axis=1) & lam.any(axis=1)):
+        typical[b] = np.median(est[b, good[b]], axis=0)
+    typical = np.maximum(typical, 0.0)[:, None, :]
+    return (yy + lam[..., None] * typical ** 2, saa + lam, say + lam[..., None] * typical)
 
 
 def fit_phong_batch(Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray, rvt: np.ndarray, exponents=DEFAULT_EXPONENTS,
                     bound_mask: np.ndarray | None = None, max_value: float = 510.0, ks_per: str = "texel",
-                    sums: FitSums | None = None):
+                    sums: FitSums | None = None, kd_support=0.0):
     """:func:`fit_phong` for B patches at once, in texel-major layout: ``Yt`` (B, T, C, M), ``Wt``
     (B, T, M) bool, ``nlt``, ``rvt`` (B, T, M) Phong factors, ``bound_mask`` (B, T, M). Returns kd, ks
     (B, T, C), p (B,) and the total squared error (B,) of each patch.
@@ -165,11 +195,12 @@ def fit_phong_batch(Yt: np.ndarray, Wt: np.ndarray, nlt: np.ndarray, rvt: np.nda
     −10 to −14 %). The stored maps keep their shape: ks is the same at every texel of the patch.
 
     ``sums``: :meth:`FitSums.of` (Yt, Wt, nlt), when several fits share them (the lobes tried in turn).
+    ``kd_support``: the prior on barely seen texels' kd (:func:`kd_prior`), where ``sums`` is not given.
     """
     if ks_per not in ("texel", "patch"):
         raise ValueError(f"ks_per must be 'texel' or 'patch', not {ks_per!r}")
     if sums is None:
-        sums = FitSums.of(Yt, Wt, nlt)
+        sums = FitSums.of(Yt, Wt, nlt, kd_support)
     Wb, Yw, yy, nlw, saa, say = sums.Wb, sums.Yw, sums.yy, sums.nlw, sums.saa, sums.say
     B = Yw.shape[0]
     # Σ W·nl·b = Σ nlw·bw, Σ W·b² = Σ bw², Σ W·b·y = Σ bw·y, with bw = (W·rv)^p
@@ -282,7 +313,8 @@ def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                    measure: str = "energy", terms: tuple[np.ndarray, np.ndarray] | None = None,
                    ks_per: str = "texel", refit_outliers: bool = True,
                    diffuse: tuple[str, ...] = ("lambert",), lobes: tuple[str, ...] = ("phong",),
-                   widths: dict[str, tuple[float, ...]] | None = None) -> PatchCompression:
+                   widths: dict[str, tuple[float, ...]] | None = None,
+                   kd_support: float = 0.0) -> PatchCompression:
     """Phong fit, clamp and PCA of one patch; also the ranks without clamping and with PCA alone.
 
     ``Y`` (M, T, C), ``W`` (M, T) texel observed, ``valid`` (M,) the sample counts for this patch,
@@ -293,7 +325,8 @@ def compress_patch(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                           np.asarray(dirs)[None], clamp=clamp, tolerance=tolerance, max_rank=max_rank,
                           exponents=exponents, measure=measure,
                           terms=None if terms is None else tuple(t[None] for t in terms), ks_per=ks_per,
-                          refit_outliers=refit_outliers, diffuse=diffuse, lobes=lobes, widths=widths)[0]
+                          refit_outliers=refit_outliers, diffuse=diffuse, lobes=lobes, widths=widths,
+                          kd_support=kd_support)[0]
 
 
 def _adopt(better: np.ndarray, candidate: tuple, current: tuple) -> tuple:
@@ -309,7 +342,8 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                    measure: str = "energy", terms: tuple[np.ndarray, np.ndarray] | None = None,
                    ks_per: str = "texel", refit_outliers: bool = True,
                    diffuse: tuple[str, ...] = ("lambert",), lobes: tuple[str, ...] = ("phong",),
-                   widths: dict[str, tuple[float, ...]] | None = None) -> list[PatchCompression]:
+                   widths: dict[str, tuple[float, ...]] | None = None,
+                   kd_support: float = 0.0) -> list[PatchCompression]:
     """:func:`compress_patch` for B patches: ``Y`` (B, M, T, C), ``W`` (B, M, T), ``valid`` (B, M),
     ``dirs`` (B, M, 4), ``terms`` (B, M, T) each (nl, rv and, for the coupled diffuse, nv). The Phong fits
     run on the whole block at once; the PCA per patch. Patches without a valid sample get an empty
@@ -334,7 +368,7 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
                              clamp=clamp, tolerance=tolerance, max_rank=max_rank, exponents=exponents,
                              measure=measure, terms=None if terms is None else tuple(np.asarray(t)[:, seen] for t in terms),
                              ks_per=ks_per, refit_outliers=refit_outliers, diffuse=diffuse, lobes=lobes,
-                             widths=widths)
+                             widths=widths, kd_support=kd_support)
         for pc in out:
             coeffs = np.zeros((M, pc.rank))
             coeffs[seen] = pc.coeffs
@@ -356,8 +390,12 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
     p = best_sse = np.zeros(B)
     model = np.full(B, models[0], np.int64)
     regressors = {mi: reflectance.diffuse_term(mi, nl_lambert, nvt) for mi in models}  # kd's, per model
+    # kd_prior's support in units of each model's regressor head-on (n·l = n·v = 1) squared
+    head = np.array([float(reflectance.diffuse_term(mi, np.ones(1), np.ones(1))[0]) ** 2
+                     for mi in range(len(DIFFUSE_MODELS))])
     for mi in models:
-        kd_m, ks_m, p_m, sse_m = fit_phong_batch(Yt, Wt, regressors[mi], rvt, exponents, ks_per=ks_per)
+        kd_m, ks_m, p_m, sse_m = fit_phong_batch(Yt, Wt, regressors[mi], rvt, exponents, ks_per=ks_per,
+                                                 kd_support=kd_support * head[mi])
         if kd is None:
             kd, ks, p, best_sse = kd_m, ks_m, p_m, sse_m
             continue
@@ -409,9 +447,10 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
             err = np.maximum(y_sat - kd[sb, st] * nl_sat[:, None] - ks[sb, st] * spec[sb, st, sm][:, None], 0.0)
             return np.bincount(sb, weights=np.einsum("nc,nc->n", err, err), minlength=B)
 
-    sums = {False: FitSums.of(Yt, Wt, nlt)}
+    support = kd_support * head[model]  # (B,) each patch's, for its diffuse model
+    sums = {False: FitSums.of(Yt, Wt, nlt, support)}
     if sat is not None:
-        sums[True] = FitSums.of(Yt, Wt & ~sat, nlt)
+        sums[True] = FitSums.of(Yt, Wt & ~sat, nlt, support)
     widths = widths or {}
     for fam in families:
         censor = fam.censored and sat is not None
@@ -453,12 +492,12 @@ def compress_block(Y: np.ndarray, W: np.ndarray, valid: np.ndarray, dirs: np.nda
         r_ph, r_an = refit & (mode == "exponent"), refit & (mode == "coefficients")
         if r_ph.any():
             kd2, ks2, p2, _ = fit_phong_batch(Yt[r_ph], inl[r_ph], nlt[r_ph], rvt[r_ph], exponents,
-                                              bound_mask=Wt[r_ph], ks_per=ks_per)
+                                              bound_mask=Wt[r_ph], ks_per=ks_per, kd_support=support[r_ph])
             kd[r_ph], ks[r_ph], p[r_ph] = kd2, ks2, p2
             spec[r_ph] = rvt[r_ph] ** p2[:, None, None]
         if r_an.any():
             kd2, ks2, _, _ = fit_phong_batch(Yt[r_an], inl[r_an], nlt[r_an], spec[r_an], (1.0,),
-                                             bound_mask=Wt[r_an], ks_per=ks_per)
+                                             bound_mask=Wt[r_an], ks_per=ks_per, kd_support=support[r_an])
             kd[r_an], ks[r_an] = kd2, ks2
         if refit.any():
             pred[refit] = predict(kd[refit], ks[refit], nlt[refit], spec[refit])

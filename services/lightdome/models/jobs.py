@@ -57,6 +57,10 @@ class PipelineParams(BaseModel):
     ks_per: Literal["texel", "patch"] = Field(
         "patch", description="Phong's specular coefficient per texel, or one per patch shared by its texels "
                              "(pools the few samples that see a sharp highlight; see docs/pipeline.md)")
+    kd_support: float = Field(
+        0.25, ge=0, le=10, description="a texel whose diffuse regressor was seen with less than this Σ (n·l·D)² "
+                                      "(in head-on samples: 0.25 is one at n·l = ½; grazing views only) takes "
+                                      "its kd partly from its patch's typical kd (ridge prior; 0: off)")
     refit_without_outliers: bool = Field(
         False, description="refit Phong without the entries whose residual exceeds the clamp (drops the "
                            "peaks of sharp highlights along with the outliers; off by default)")

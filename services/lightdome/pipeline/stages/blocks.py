@@ -233,7 +233,7 @@ def run_block(spec: dict | StageContext, block: int, progress: Progress = _noop,
                                      ks_per=params.ks_per,
                                      refit_outliers=params.refit_without_outliers,
                                      diffuse=tuple(params.diffuse),
-                                     lobes=tuple(params.lobes))
+                                     lobes=tuple(params.lobes), kd_support=params.kd_support)
         for i, pc in zip(idx, pcs, strict=True):
             out["phong/kd"][i] = pc.kd.reshape(S, S, C)
             out["phong/ks"][i] = pc.ks.reshape(S, S, C)
