@@ -26,6 +26,7 @@ from lightdome.stores.damage import UNREACHABLE, DamagedStore
 TRANSIENT = UNREACHABLE
 MAX_RETRIES = 3
 REQUEST_KEYS = ("capture", "scan", "out", "replace", "params")  # JobRequest's fields: what the board records
+SQL_POLL_S = 0.2  # seconds between the embedded broker's polls for new tasks
 FILL_WAIT_RETRIES = 300  # × 2 s: how long fill waits for the last duplicate-counted block
 
 
@@ -48,6 +49,14 @@ def make_celery(settings: PipelineSettings) -> Celery:
                      # worker killed inside a sweep blocks every redelivery for five minutes
                      "unacked_mutex_expire": max(5, min(60, int(settings.visibility_timeout_s / 2))),
                      "global_keyprefix": f"{settings.prefix}:"}
+    elif settings.broker.startswith("sqla+"):
+        # the embedded SQLite broker is polled: kombu's default of 1 s between polls put a second between
+        # every two tasks of a job (a paper-scale job is ~70 tasks); a poll is one indexed SELECT. The
+        # transport option would be the place, but kombu's SQLAlchemy transport hands every option it does
+        # not know to create_engine(), which rejects it; so the transport's class default is set.
+        from kombu.transport import sqlalchemy as kombu_sql
+
+        kombu_sql.Transport.polling_interval = SQL_POLL_S
     backend_opts = {"global_keyprefix": f"{settings.prefix}:"} if settings.result_backend.startswith("redis") else {}
     app.conf.update(
         task_default_queue=settings.queue,
