@@ -45,10 +45,10 @@ lint: venv
 schemas: venv
 	$(VENV)/bin/lightdome schemas
 
-# one BLAS/OpenMP thread, as `lightdome worker` runs: on two cores OpenBLAS's threads made a 20×588 SVD
+# one OpenBLAS thread, as `lightdome worker` runs: on two cores OpenBLAS's threads made a 20×588 SVD
 # 5× slower, and the in-process pipeline and render tests are made of such small products
 test: setup lint
-	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 $(VENV)/bin/pytest
+	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/pytest
 
 bench: setup
 	@for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
