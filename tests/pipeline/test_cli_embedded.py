@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zarr
 
 from lightdome.stores.btf import BTFStore
 from tests.conftest import REPO, stop_process
@@ -74,10 +73,10 @@ def test_process_eager_and_embedded_broker_agree(synth_capture, tmp_path, artifa
     assert (tmp_path / "data" / "broker.sqlite").exists()  # the embedded broker really carried it
     q = BTFStore.open(str(tmp_path / "queued.zarr")).quality
     assert q["images_per_patch"]["total"] > 2
-    a = zarr.open_group(str(tmp_path / "eager.zarr"), mode="r")
-    b = zarr.open_group(str(tmp_path / "queued.zarr"), mode="r")
+    # as a reader gets them: a packed store's derived and compact arrays keep no chunks of their own
+    a, b = BTFStore.open(str(tmp_path / "eager.zarr")), BTFStore.open(str(tmp_path / "queued.zarr"))
     for name in ("phong/kd", "pca/coeffs", "samples/dirs", "mesh/vertices"):
-        np.testing.assert_array_equal(np.asarray(a[name][...]), np.asarray(b[name][...]), err_msg=name)
+        np.testing.assert_array_equal(np.asarray(a._a(name)), np.asarray(b._a(name)), err_msg=name)
 
 
 def test_a_job_no_worker_takes_says_how_to_start_one(lonely_job):

@@ -91,7 +91,20 @@ PACKED_SCRIPT = textwrap.dedent('''
             a = a + off[p if off.shape[0] > 1 else 0]
         return a
 
-    print(json.dumps({n: value(n).tolist() for n in ("phong/kd", "phong/ks", "pca/mean")}))
+    out = {n: value(n).tolist() for n in ("phong/kd", "phong/ks", "pca/mean")}
+    # pca/coeffs with the attribute "compact": pca/coeffs_values holds the entries of the valid samples
+    # below each patch's rank, patch by patch, rank by rank, sample by sample; the others are 0
+    c = g["pca/coeffs"]
+    assert c.attrs.get("compact")
+    valid, rank = g["samples/valid"][...].astype(bool), g["pca/rank"][...].astype(int)
+    counts = valid.sum(1) * rank
+    start = int(counts[:p].sum())
+    mine = g["pca/coeffs_values"][start:start + counts[p]].astype(float).reshape(rank[p], valid[p].sum())
+    coeffs = np.zeros(c.shape[1:])
+    coeffs[np.flatnonzero(valid[p]), :rank[p]] = mine.T
+    sc = g["pca/coeffs_scale"]
+    out["pca/coeffs"] = (coeffs * sc[p if sc.shape[0] > 1 else 0]).tolist()
+    print(json.dumps(out))
 ''')
 
 
@@ -102,7 +115,7 @@ def test_plain_zarr_reader_decodes_a_packed_store(packed_store, tmp_path):
     assert st.attrs["storage"]["profile"]
     script = tmp_path / "packed_reader.py"
     script.write_text(PACKED_SCRIPT)
-    p = int(np.argmax(st.valid.sum(1)))
+    p = int(np.argmax(st.valid.sum(1) * (np.asarray(st.rank) > 0)))  # a patch with eigen-textures
     out = subprocess.run([sys.executable, "-I", str(script), inline_store, str(p)], capture_output=True,
                          text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 0, out.stderr

@@ -6,8 +6,9 @@ from __future__ import annotations
 import shutil
 
 import numpy as np
+import pytest
 
-from lightdome.stores.btf import DERIVED, BTFStore
+from lightdome.stores.btf import DERIVED, BTFStore, DamagedStore
 
 
 def test_pack_a_pipeline_store(inline_store, tmp_path):
@@ -55,6 +56,15 @@ def test_a_packed_store_keeps_no_coefficients_the_renderer_never_reads(inline_st
     packed = np.asarray(after._a("pca/coeffs"))
     assert not packed[~valid].any()
     rank = np.asarray(after.rank)
+    # stored compact: only the valid samples' entries below each patch's rank, no (P, M, K) chunks
+    assert after.group["pca/coeffs"].attrs.get("compact")
+    assert not after.group["pca/coeffs"].nchunks_initialized
+    assert after.group["pca/coeffs_values"].shape == (int((valid.sum(1) * rank).sum()),)
+    beyond = np.arange(packed.shape[2])[None, None, :] >= rank[:, None, None]
+    assert not packed[np.broadcast_to(beyond, packed.shape)].any()
+    counts = after.byte_counts()["arrays"]
+    assert counts["pca/coeffs_values"] > 0 and "pca/coeffs" not in counts  # counted as the renderer's
+    np.testing.assert_array_equal(np.asarray(after._a("pca/coeffs", 3)), packed[3])  # one patch as all
     # the valid samples' residuals as the renderer reconstructs them stay those of the unpacked store, up to
     # the quantisation of the eigen-textures (3–4 bits: docs/stores.md)
     err = ref = 0.0
@@ -159,3 +169,16 @@ def test_barycentrics_are_judged_by_the_point_they_give_not_on_a_sliver_face_by_
     storage = BTFStore.open(far, "r+").pack()
     assert "patches/texel_bary" not in storage["derived"]
     assert storage["derive_errors"]["patches/texel_bary"] > 1e-3
+
+
+def test_compact_coefficients_that_do_not_match_valid_and_rank_are_reported_damaged(inline_store, tmp_path):
+    url = str(tmp_path / "c.zarr")
+    shutil.copytree(inline_store, url)
+    BTFStore.open(url, "r+").pack()
+    g = BTFStore.open(url, "r+").group
+    rank = np.asarray(g["pca/rank"][...])
+    p = int(np.flatnonzero(rank > 0)[0])
+    rank[p] += 1  # one more eigen-texture than the values hold
+    g["pca/rank"][...] = rank
+    with pytest.raises(DamagedStore, match="pca/coeffs_values"):
+        BTFStore.open(url)._a("pca/coeffs")

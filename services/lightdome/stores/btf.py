@@ -42,8 +42,10 @@ from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, test
     FIX_SUFFIX,
     GEOMETRY_ARRAYS,
     OFFSET_SUFFIX,
+    PACKED_CHUNK_BYTES,
     SCALE_SUFFIX,
     STORAGE_PROFILES,
+    VALUES_SUFFIX,
     ZSTD_LEVEL,
     best_shuffle,
     packed_chunks,
@@ -53,6 +55,16 @@ from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, test
 )
 
 BTF_VERSION = 1
+COMPACT_ARRAY = "pca/coeffs"  # the array pack may store compact (BTFStore._expanded)
+
+
+def compact_entries(valid, rank, K: int) -> np.ndarray:
+    """(P, K, M) bool: the entries of a compact ``pca/coeffs`` that are stored, rank-major within each
+    patch: valid samples below the patch's rank."""
+    valid = np.asarray(valid, bool)
+    rank = np.asarray(rank, np.int64)
+    return (np.arange(K)[None, :, None] < rank[:, None, None]) & valid[:, None, :]
+
 PHONG_FORMULA = ("I = kd*max(n.l,0)*D + ks*max(r.v,0)^p + mean + sum_k coeffs[p,m,k]*basis[p,k]; "
                  "D = 1 where phong/diffuse is 0 (Lambert), else attrs.diffuse_formula (coupled); "
                  "l, v = unit vectors of samples/dirs (theta, phi in degrees) in the patch frame "
@@ -207,7 +219,10 @@ class BTFStore:
         array (one with a ``<name>_scale`` companion, :meth:`pack`) comes back as float32 values: ``sel`` is
         then ``...``, an int or a slice along the first axis (P)."""
         where = self.url or "BTF store"
-        data = damage.read(self.group, name, where, sel)  # DamagedStore first, for any array
+        if name == COMPACT_ARRAY and name in self.group and self.group[name].attrs.get("compact"):
+            data = self._expanded(name)[sel]
+        else:
+            data = damage.read(self.group, name, where, sel)  # DamagedStore first, for any array
         if name in DERIVED and self.group[name].attrs.get("derived"):
             return self._derived(name)[sel]
         scale_name = name + SCALE_SUFFIX
@@ -218,6 +233,24 @@ class BTFStore:
         if name + OFFSET_SUFFIX in self.group:
             out = out + damage.read(self.group, name + OFFSET_SUFFIX, where, sel)
         return out.astype(np.float32)
+
+    def _expanded(self, name: str) -> np.ndarray:
+        """A compact array (``pca/coeffs`` of a packed store, attribute ``compact``) as stored integers in its
+        full shape (P, M, K): ``<name>_values`` holds, patch by patch and rank by rank, the entries of the
+        valid samples (``samples/valid``) below the patch's rank (``pca/rank``); every other entry is 0."""
+        cache = self.__dict__.setdefault("_derived_cache", {})
+        if name not in cache:
+            where = self.url or "BTF store"
+            values = damage.read(self.group, name + VALUES_SUFFIX, where)
+            keep = compact_entries(damage.read(self.group, "samples/valid", where),
+                                   damage.read(self.group, "pca/rank", where), self.group[name].shape[2])
+            if int(keep.sum()) != values.size:
+                raise DamagedStore(f"{where}: {name}{VALUES_SUFFIX} holds {values.size} values, samples/valid "
+                                   f"and pca/rank call for {int(keep.sum())}")
+            full = np.zeros(keep.shape, values.dtype)  # (P, K, M): rank-major within a patch
+            full[keep] = values
+            cache[name] = full.transpose(0, 2, 1)
+        return cache[name]
 
     def _derived(self, name: str) -> np.ndarray:
         """A :data:`DERIVED` array computed from the arrays it derives from (cached, float32)."""

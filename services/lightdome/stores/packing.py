@@ -12,17 +12,21 @@ import numpy as np
 
 from lightdome.stores.btf import (
     APPEARANCE_ARRAYS,
+    COMPACT_ARRAY,
     DERIVE_TOLERANCE,
     DERIVED,
     FIX_SUFFIX,
     GEOMETRY_ARRAYS,
     OFFSET_SUFFIX,
+    PACKED_CHUNK_BYTES,
     SCALE_SUFFIX,
     STORAGE_PROFILES,
+    VALUES_SUFFIX,
     ZSTD_LEVEL,
     BTFStore,
     best_shuffle,
     closest_barycentric,
+    compact_entries,
     grid_points,
     packed_chunks,
     packed_codec,
@@ -82,8 +86,28 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
         chunks, fill = packed_chunks(tuple(old.chunks), q), old.fill_value
         # written through the arrays create_array returns: the group's consolidated metadata (a packed
         # store packed again) still describes the old ones
-        g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=fill,
-                       compressors=packed_codec(level, best_shuffle(q, level, chunks[0])), overwrite=True)[...] = q
+        compact = n == COMPACT_ARRAY and q.ndim == 3 and "samples/valid" in g and "pca/rank" in g
+        arr = g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=0 if compact else fill,
+                             compressors=packed_codec(level, best_shuffle(q, level, chunks[0])), overwrite=True)
+        vname = n + VALUES_SUFFIX
+        if compact:
+            # only the entries a renderer reads (valid samples, ranks below the patch's), patch by patch and
+            # rank by rank: the zeros of the (P, M, K) layout cost 30 % of the coefficients' bytes at 1,080
+            # frames; the full array keeps its shape and no chunks (BTFStore._expanded)
+            keep = compact_entries(np.asarray(g["samples/valid"][...]), np.asarray(g["pca/rank"][...]), q.shape[2])
+            values = np.ascontiguousarray(q.transpose(0, 2, 1))[keep]
+            step = max(1, PACKED_CHUNK_BYTES // max(values.itemsize, 1))
+            g.create_array(vname, shape=values.shape, chunks=(min(step, max(values.size, 1)),), dtype=q.dtype,
+                           fill_value=0, compressors=packed_codec(level, best_shuffle(values, level)),
+                           overwrite=True)[...] = values
+            arr.attrs["compact"] = (f"{vname}: the entries of the valid samples (samples/valid) below each "
+                                    "patch's rank (pca/rank), patch by patch, rank by rank, sample by sample; "
+                                    "every other entry is 0")
+            store.__dict__.pop("_derived_cache", None)
+        else:
+            arr[...] = q
+            if vname in g:
+                del g[vname]
         sname = n + SCALE_SUFFIX
         if sc is not None:
             g.create_array(sname, shape=sc.shape, chunks=(min(chunks[0], sc.shape[0]),) + sc.shape[1:],
@@ -97,7 +121,7 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
         elif oname in g:
             del g[oname]
         record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {}),
-                     **({"offset": oname} if off is not None else {})}
+                     **({"offset": oname} if off is not None else {}), **({"values": vname} if compact else {})}
 
     for n in names:  # derivable arrays later: written only where the derivation does not hold
         if not (derive and n in DERIVED):

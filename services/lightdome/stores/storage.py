@@ -22,6 +22,8 @@ GEOMETRY_ARRAYS = ("mesh/vertices", "mesh/faces", "mesh/face_patch", "mesh/verte
 SCALE_SUFFIX, OFFSET_SUFFIX = "_scale", "_offset"
 # a derived array's exceptions (patches/texel_face_fix: flat texel index, face), counted with it
 FIX_SUFFIX = "_fix"
+# a compact array's values (pca/coeffs_values: the coefficients of valid samples below each patch's rank)
+VALUES_SUFFIX = "_values"
 
 # storage of the arrays a renderer reads (``BTFStore.pack``, docs/stores.md "Storage"): array → (dtype,
 # axes a quantisation scale is computed over (the scale is shared along them), None: a plain cast).
