@@ -182,3 +182,12 @@ def test_compact_coefficients_that_do_not_match_valid_and_rank_are_reported_dama
     g["pca/rank"][...] = rank
     with pytest.raises(DamagedStore, match="pca/coeffs_values"):
         BTFStore.open(url)._a("pca/coeffs")
+
+
+def test_the_reports_compression_ratio_counts_the_store_as_installed(packed_store):
+    """The job's report gives the ratio of the installed store, counted after its last attribute write (it
+    had counted consolidated metadata written while packing, which those writes drop again)."""
+    st = BTFStore.open(packed_store)
+    counts = st.byte_counts()
+    assert st.quality["store_data_bytes"] == pytest.approx(counts["renderer"], abs=64)  # the digits it holds
+    assert st.quality["compression_ratio"] == pytest.approx(counts["compression_ratio"], rel=1e-3)

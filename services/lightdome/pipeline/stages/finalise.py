@@ -1,4 +1,4 @@
-"""Stage 8, finalise: the quality report, provenance and consolidated metadata, then the partial store
+"""Stage 8, finalise: the quality report and provenance, then the partial store
 installed at ``out``."""
 
 from __future__ import annotations
@@ -12,6 +12,13 @@ from lightdome.core.reflectance import DIFFUSE_MODELS, LOBES
 from lightdome.stores.btf import EXCLUSION_KINDS, BTFStore
 
 from .common import Progress, StageContext, _installed_by, _noop, install, open_out, record
+
+
+def byte_figures(counts: dict) -> dict:
+    """The report's figures of :meth:`BTFStore.byte_counts`."""
+    return {"compression_ratio": counts["compression_ratio"], "raw_object_bytes": counts["raw_object_bytes"],
+            "store_data_bytes": counts["renderer"],
+            "store_bytes": {k: counts[k] for k in ("appearance", "geometry", "metadata", "other", "total")}}
 
 
 def quality_report(store: BTFStore) -> dict:
@@ -57,9 +64,7 @@ def quality_report(store: BTFStore) -> dict:
     return {
         "images_per_patch": {"fit": 2.0, "pca": mean(rank), "total": 2.0 + mean(rank),
                              "no_clamp": 2.0 + mean(rnc), "pca_only": mean(rpo)},
-        "compression_ratio": counts["compression_ratio"], "raw_object_bytes": counts["raw_object_bytes"],
-        "store_data_bytes": counts["renderer"],
-        "store_bytes": {k: counts[k] for k in ("appearance", "geometry", "metadata", "other", "total")},
+        **byte_figures(counts),
         "rms_error": float(rms[used].mean()) if used.any() else None,
         "fit_psnr_object_db": fit_psnr,
         "phong_rms": mean(q["phong_rms"]),
@@ -93,9 +98,8 @@ def finalise(spec: dict | StageContext, progress: Progress = _noop, extra_proven
     store = open_out(ctx)
     if ctx.params.pack and "storage" not in store.attrs:  # (a redelivered finalise finds it packed)
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # zarr: consolidated metadata is not in the v3 spec yet
+            warnings.simplefilter("ignore")  # zarr warns of v3 features it calls unstable while arrays are rewritten
             store.pack(normal_smoothing_mm=ctx.params.normal_smoothing_mm)
-            store.consolidate()
         store = BTFStore.open(store.url, "r+")
     rep = quality_report(store)
     rep["timings_s"]["total"] = round(sum(v for k, v in rep["timings_s"].items() if v and k != "total"), 4)
@@ -103,10 +107,11 @@ def finalise(spec: dict | StageContext, progress: Progress = _noop, extra_proven
         "capture": ctx.capture, "capture_session": store.attrs.get("capture_session"),
         "scan": ctx.scan, "parameters": ctx.submitted_params or ctx.params.model_dump(), "versions": store.attrs.get("versions"),
         "timings_s": rep["timings_s"], **(extra_provenance or {})})
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # zarr warns that consolidated metadata is not in the v3 spec yet
-        store.consolidate()
     record(store, "finalise", t0, {})
+    # the bytes once more, now that every attribute is written: the report's ratio is the installed store's
+    # (it had counted consolidated metadata that the attribute writes drop again: 13.36:1 for 13.88:1)
+    rep.update(byte_figures(store.byte_counts()))
+    store.update_attrs(quality=rep)
     install(ctx)
     progress("finalise", 1.0, "done")
     return rep
