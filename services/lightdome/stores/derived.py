@@ -28,10 +28,9 @@ DERIVED = {
     "samples/dirs": "local angles in patches/frame of the unit vectors from patches/centre to "
                     "samples/lamp_position[m] (θl, φl) and samples/camera_position[m] (θv, φv)",
 }
-# how close a derived array must come to the stored one for pack to drop its chunks
-# (face: the distance between the texel's points on either face, where they differ; bary: where they do not)
-# mm on the surface (faces: between the points on a derived and a stored face that differ; barycentrics:
-# between the points they give on the same face), mm, degrees, degrees
+# how close a derived array must come to the stored one for pack to drop its chunks: faces and barycentrics
+# in mm on the surface (faces: between the texel's points on a derived and a stored face where they differ;
+# barycentrics: between the points they give on the same face), positions mm, normals and directions degrees
 DERIVE_TOLERANCE = {"patches/texel_face": 0.05, "patches/texel_bary": 1e-3, "patches/texel_position": 0.05,
                     "patches/texel_normal": 0.2, "samples/dirs": 0.05}
 

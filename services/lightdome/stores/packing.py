@@ -87,8 +87,10 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
         # written through the arrays create_array returns: the group's consolidated metadata (a packed
         # store packed again) still describes the old ones
         compact = n == COMPACT_ARRAY and q.ndim == 3 and "samples/valid" in g and "pca/rank" in g
+        # (a compact array writes no chunks of its own: no shuffle to choose for it)
+        codec = packed_codec(level) if compact else packed_codec(level, best_shuffle(q, level, chunks[0]))
         arr = g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=0 if compact else fill,
-                             compressors=packed_codec(level, best_shuffle(q, level, chunks[0])), overwrite=True)
+                             compressors=codec, overwrite=True)
         vname = n + VALUES_SUFFIX
         if compact:
             # only the entries a renderer reads (valid samples, ranks below the patch's), patch by patch and
@@ -156,19 +158,26 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
     face0 = np.asarray(store._a("patches/texel_face")) if "patches/texel_face" in g else None
     ok = face0 >= 0 if face0 is not None else None
 
+    mesh: dict[str, np.ndarray] = {}
+
+    def triangles(face) -> np.ndarray:
+        """(n, 3, 3) the corners of mesh faces ``face`` (the mesh read once)."""
+        if not mesh:
+            mesh["v"] = np.asarray(store._a("mesh/vertices"), np.float64)
+            mesh["f"] = np.asarray(store._a("mesh/faces"), np.int64)
+        return mesh["v"][mesh["f"][np.asarray(face, np.int64)]]
+
     def face_distances(new, old):
         """(P, S, S): the distance between a texel's points on its derived and its stored face (0 where they
         are the same face, inf where only one of them is a face)."""
         out = np.where((new >= 0) != (old >= 0), np.inf, 0.0)
         differ = (new >= 0) & (old >= 0) & (new != old)
         if differ.any():
-            verts = np.asarray(store._a("mesh/vertices"), np.float64)
-            faces = np.asarray(store._a("mesh/faces"), np.int64)
             grid = grid_points(store._a("patches/uv_origin"), store._a("patches/uv_axes"), store.patch_size)
             x = grid[differ]
             pts = []
-            for f in (new[differ].astype(np.int64), old[differ].astype(np.int64)):
-                tri = verts[faces[f]]
+            for f in (new[differ], old[differ]):
+                tri = triangles(f)
                 pts.append(np.einsum("nk,nkj->nj", closest_barycentric(x, tri), tri))
             out[differ] = np.linalg.norm(pts[0] - pts[1], axis=1)
         return out
@@ -179,9 +188,7 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
         apart in barycentrics for 0.2 µm on the surface), so they are not compared directly."""
         if not len(face):
             return np.zeros(0)
-        tri = np.asarray(store._a("mesh/vertices"), np.float64)[np.asarray(store._a("mesh/faces"), np.int64)[
-            np.asarray(face, np.int64)]]
-        return np.linalg.norm(np.einsum("nk,nkj->nj", new - old, tri), axis=1)
+        return np.linalg.norm(np.einsum("nk,nkj->nj", new - old, triangles(face)), axis=1)
 
     def fix_of(new, old):
         """Texels whose derived face is not the stored one: few (ties at ridges that the closest-point
