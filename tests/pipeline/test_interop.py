@@ -104,6 +104,15 @@ PACKED_SCRIPT = textwrap.dedent('''
     coeffs[np.flatnonzero(valid[p]), :rank[p]] = mine.T
     sc = g["pca/coeffs_scale"]
     out["pca/coeffs"] = (coeffs * sc[p if sc.shape[0] > 1 else 0]).tolist()
+    # the mesh, attribute "delta": stored as differences along axis 0, values = their cumulative sum;
+    # the vertices then as integers × mesh/vertices_scale + mesh/vertices_offset
+    for name in ("mesh/vertices", "mesh/faces"):
+        a = g[name]
+        assert a.attrs.get("delta")
+        values = np.cumsum(a[...], axis=0, dtype=a.dtype)
+        if name + "_scale" in g:
+            values = values.astype(np.float32) * g[name + "_scale"][...] + g[name + "_offset"][...]
+        out[name] = values[p].tolist()  # one row, as the others
     print(json.dumps(out))
 ''')
 
@@ -122,6 +131,7 @@ def test_plain_zarr_reader_decodes_a_packed_store(packed_store, tmp_path):
     res = json.loads(out.stdout)
     for name, theirs in res.items():
         np.testing.assert_allclose(np.asarray(theirs), st._a(name)[p], rtol=1e-5, atol=1e-4)
+    assert {"mesh/vertices", "mesh/faces"} <= set(res)
 
 
 def test_plain_zarr_reader_reconstructs_like_lightdome(inline_store, tmp_path):

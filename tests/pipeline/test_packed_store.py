@@ -8,7 +8,8 @@ import shutil
 import numpy as np
 import pytest
 
-from lightdome.stores.btf import DERIVED, BTFStore, DamagedStore
+from lightdome.stores.btf import DELTA_ATTR, DERIVED, LAYOUT_ARRAYS, BTFStore, DamagedStore
+from lightdome.stores.storage import delta_decode, delta_encode, on_vertex_grid, snap_to_vertex_grid, vertex_grid
 
 
 def test_pack_a_pipeline_store(inline_store, tmp_path):
@@ -191,3 +192,56 @@ def test_the_reports_compression_ratio_counts_the_store_as_installed(packed_stor
     counts = st.byte_counts()
     assert st.quality["store_data_bytes"] == pytest.approx(counts["renderer"], abs=64)  # the digits it holds
     assert st.quality["compression_ratio"] == pytest.approx(counts["compression_ratio"], rel=1e-3)
+
+
+def test_the_mesh_is_stored_exactly_as_grid_steps_and_differences(inline_store, packed_store):
+    """The aligned vertices lie on the vertex grid, so a packed store keeps them as uint16 steps, and it
+    keeps vertices and triangles as differences between neighbouring rows; a reader gets them exactly."""
+    ref, st = BTFStore.open(inline_store), BTFStore.open(packed_store)
+    assert on_vertex_grid(ref._a("mesh/vertices")) is not None  # align snapped them
+    arrays = st.attrs["storage"]["arrays"]
+    assert arrays["mesh/vertices"]["dtype"] == "uint16" and arrays["mesh/vertices"]["delta"]
+    assert arrays["mesh/faces"]["delta"] and st.group["mesh/faces"].attrs.get(DELTA_ATTR)
+    for name in ("mesh/vertices", "mesh/faces"):
+        np.testing.assert_array_equal(st._a(name), ref._a(name))
+        stored = np.asarray(st.group[name][...])
+        assert not np.array_equal(stored, np.asarray(ref.group[name][...]))  # differences, not the values
+    # the patch layout follows from the mesh and the face patches by the pipeline's formula, exactly
+    for name in (*LAYOUT_ARRAYS, "patches/texel_inside"):
+        assert st.group[name].attrs.get("derived") and not st.group[name].nchunks_initialized, name
+        np.testing.assert_array_equal(st._a(name), ref._a(name))
+
+
+def test_vertex_grid_snapping_moves_a_vertex_less_than_a_micrometre_and_round_trips():
+    rng = np.random.default_rng(3)
+    v = rng.uniform([-33, -61, -34], [34, 61, 34], (500, 3)).astype(np.float32)
+    step, _ = vertex_grid(v)
+    assert step == 2.0 ** -9  # 122 mm across: 1.95 µm steps
+    snapped = snap_to_vertex_grid(v)
+    assert np.abs(snapped.astype(np.float64) - v).max() <= step / 2 + 1e-6
+    q, step2, origin2 = on_vertex_grid(snapped)
+    assert step2 == step and q.dtype == np.uint16
+    np.testing.assert_array_equal(q.astype(np.float32) * np.float32(step) + origin2.astype(np.float32), snapped)
+    assert on_vertex_grid(v) is None  # the raw coordinates are not on it: pack keeps them as float32
+    wrap = np.array([[65535, 0, 7], [0, 65535, 7], [3, 3, 3]], np.uint16)
+    assert delta_encode(wrap)[1, 0] == 1  # wraps in the dtype
+    np.testing.assert_array_equal(delta_decode(delta_encode(wrap)), wrap)
+
+
+def test_a_patch_layout_that_does_not_follow_from_the_mesh_is_kept(inline_store, tmp_path):
+    """A frame that is not the formula's (written by something else than the pipeline) keeps its chunks,
+    and the arrays derived from it are judged against it."""
+    url = str(tmp_path / "f.zarr")
+    shutil.copytree(inline_store, url)
+    g = BTFStore.open(url, "r+").group
+    frame = np.asarray(g["patches/frame"][...], np.float64)
+    c, s = np.cos(0.01), np.sin(0.01)  # every frame turned 0.57° about its normal
+    t, b = frame[:, 0].copy(), frame[:, 1].copy()
+    frame[:, 0], frame[:, 1] = c * t + s * b, c * b - s * t
+    g["patches/frame"][...] = frame.astype(np.float32)
+    storage = BTFStore.open(url, "r+").pack()
+    assert "patches/frame" not in storage["derived"] and storage["derive_errors"]["patches/frame"] > 1e-3
+    assert "patches/centre" in storage["derived"]
+    st = BTFStore.open(url)
+    assert st.group["patches/frame"].nchunks_initialized
+    np.testing.assert_allclose(st._a("patches/frame"), frame, atol=1e-3)  # float16 geometry aside

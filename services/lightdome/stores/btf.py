@@ -33,12 +33,15 @@ from lightdome.stores.damage import DamagedStore  # noqa: F401 (re-exported)
 from lightdome.stores.derived import (  # noqa: F401 (re-exported: packing, tests)
     DERIVE_TOLERANCE,
     DERIVED,
+    LAYOUT_ARRAYS,
     closest_barycentric,
     derive,
     grid_points,
 )
 from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, tests, bench)
     APPEARANCE_ARRAYS,
+    DELTA_ARRAYS,
+    DELTA_ATTR,
     FIX_SUFFIX,
     GEOMETRY_ARRAYS,
     OFFSET_SUFFIX,
@@ -48,10 +51,14 @@ from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, test
     VALUES_SUFFIX,
     ZSTD_LEVEL,
     best_shuffle,
+    delta_decode,
+    delta_encode,
+    on_vertex_grid,
     packed_chunks,
     packed_codec,
     quantise,
     quantise_affine,
+    snap_to_vertex_grid,
 )
 
 BTF_VERSION = 1
@@ -221,6 +228,8 @@ class BTFStore:
         where = self.url or "BTF store"
         if name == COMPACT_ARRAY and name in self.group and self.group[name].attrs.get("compact"):
             data = self._expanded(name)[sel]
+        elif name in DELTA_ARRAYS and name in self.group and self.group[name].attrs.get(DELTA_ATTR):
+            data = delta_decode(damage.read(self.group, name, where))[sel]  # differences along axis 0
         else:
             data = damage.read(self.group, name, where, sel)  # DamagedStore first, for any array
         if name in DERIVED and self.group[name].attrs.get("derived"):
@@ -384,7 +393,7 @@ class BTFStore:
             lamp = np.atleast_2d(np.asarray(g["samples/lamp_position"][m], np.float64))
             terms = texel_phong_factors(pos[None], nrm[None], cam[:, None, None], lamp[:, None, None])
             if lobe:
-                t_ref = np.asarray(g["patches/frame"][p, 0], np.float64)
+                t_ref = np.asarray(self._a("patches/frame", p)[0], np.float64)
                 v = normalize(cam[:, None, None] - pos[None])
                 l = normalize(lamp[:, None, None] - pos[None])  # noqa: E741
                 terms = (*terms, *half_vector_terms(l, v, nrm[None], t_ref))

@@ -27,12 +27,27 @@ DERIVED = {
                            "smoothing_mm) around each vertex",
     "samples/dirs": "local angles in patches/frame of the unit vectors from patches/centre to "
                     "samples/lamp_position[m] (θl, φl) and samples/camera_position[m] (θv, φv)",
+    **{f"patches/{n}": f"lightdome.core.patches.patch_layout(mesh/vertices, mesh/faces, mesh/face_patch, "
+                       f"patch_size)['{n}']: {what}" for n, what in (
+        ("frame", "rows t, b, n: n the unit area-weighted mean face normal of the patch's faces, t the "
+                  "reference tangent (+Y projected, else +X), b = n × t"),
+        ("centre", "the area-weighted mean of the patch's face centroids"),
+        ("uv_origin", "centre + (u_mid - side/2)·t + (v_mid - side/2)·b, the square grid's corner over the "
+                      "extent of the patch's vertices in (t, b) about the centre, side its larger width"),
+        ("uv_axes", "side·t and side·b"))},
+    "patches/texel_inside": "mesh/face_patch[f] == p, f the texel's face patches/texel_face, or where that is -1 "
+                            "the closest face to the texel's grid point",
 }
+LAYOUT_ARRAYS = ("patches/frame", "patches/centre", "patches/uv_origin", "patches/uv_axes")
 # how close a derived array must come to the stored one for pack to drop its chunks: faces and barycentrics
 # in mm on the surface (faces: between the texel's points on a derived and a stored face where they differ;
 # barycentrics: between the points they give on the same face), positions mm, normals and directions degrees
 DERIVE_TOLERANCE = {"patches/texel_face": 0.05, "patches/texel_bary": 1e-3, "patches/texel_position": 0.05,
-                    "patches/texel_normal": 0.2, "samples/dirs": 0.05}
+                    "patches/texel_normal": 0.2, "samples/dirs": 0.05,
+                    # the pipeline computes the layout by the same formula from the same vertices: alike to
+                    # float32 rounding (frame components, mm), or kept; which texels are inside: all alike
+                    "patches/frame": 1e-6, "patches/centre": 1e-4, "patches/uv_origin": 1e-4,
+                    "patches/uv_axes": 1e-4, "patches/texel_inside": 0}
 
 
 def grid_points(uv_origin: np.ndarray, uv_axes: np.ndarray, S: int) -> np.ndarray:
@@ -80,6 +95,13 @@ def derive(store, name: str) -> np.ndarray:
         radius = float(store.group[name].attrs["smoothing_mm"])
         return smoothed_vertex_normals(np.asarray(store._a("mesh/vertices"), np.float64),
                                        np.asarray(store._a("mesh/faces")), radius).astype(np.float32)
+    if name in LAYOUT_ARRAYS:
+        return _layout(store)[name.split("/")[1]].astype(np.float32)
+    if name == "patches/texel_inside":
+        face = np.asarray(store._a("patches/texel_face"), np.int64)
+        face = np.where(face >= 0, face, _closest_faces(store)[0].reshape(face.shape))
+        owner = np.arange(face.shape[0])[:, None, None]
+        return np.asarray(store._a("mesh/face_patch"), np.int64)[face] == owner
     if name == "samples/dirs":
         from lightdome.core.conventions import local_angles
 
@@ -89,16 +111,8 @@ def derive(store, name: str) -> np.ndarray:
         cam = np.asarray(store._a("samples/camera_position"), np.float64).reshape(1, -1, 3)
         out = np.stack([*local_angles(frame, lamp - centre), *local_angles(frame, cam - centre)], -1)
     elif name == "patches/texel_face":
-        import open3d as o3d
-
-        axes = np.asarray(store._a("patches/uv_axes"), np.float64)
         S = store.patch_size
-        grid = grid_points(store._a("patches/uv_origin"), axes, S).reshape(-1, 3).astype(np.float32)
-        scene = raycast_scene(store._a("mesh/vertices"), store._a("mesh/faces"))
-        ans = scene.compute_closest_points(o3d.core.Tensor(grid))
-        prim = ans["primitive_ids"].numpy().astype(np.int64)
-        side = np.repeat(np.linalg.norm(axes[:, 0], axis=1), S * S)
-        far = np.linalg.norm(ans["points"].numpy().astype(np.float64) - grid, axis=1) > 0.5 * side
+        prim, far = _closest_faces(store)
         face = np.where(far, -1, prim).astype(np.int32)
         fix = name + FIX_SUFFIX
         if fix in store.group and store.group[fix].shape[0]:  # the texels pack found derived wrongly
@@ -127,3 +141,34 @@ def derive(store, name: str) -> np.ndarray:
                                   (P, S, S, 3)).copy()
             out[ok] = normalize(np.einsum("nk,nkj->nj", bary[ok], vn[faces[face[ok]]]))
     return out.astype(np.float32)
+
+
+def _layout(store) -> dict[str, np.ndarray]:
+    """The patch layout of ``store``'s mesh and face patches (cached with the derived arrays)."""
+    cache = store.__dict__.setdefault("_derived_cache", {})
+    if "_layout" not in cache:
+        from lightdome.core.patches import patch_layout
+
+        cache["_layout"] = patch_layout(np.asarray(store._a("mesh/vertices"), np.float64),
+                                        np.asarray(store._a("mesh/faces"), np.int64),
+                                        np.asarray(store._a("mesh/face_patch"), np.int64), store.patch_size)
+    return cache["_layout"]
+
+
+def _closest_faces(store) -> tuple[np.ndarray, np.ndarray]:
+    """(prim, far), flat over the texels: the mesh face closest to each texel's grid point (Open3D), and
+    whether that point is farther than half the patch side from it (cached with the derived arrays)."""
+    cache = store.__dict__.setdefault("_derived_cache", {})
+    if "_closest" not in cache:
+        import open3d as o3d
+
+        axes = np.asarray(store._a("patches/uv_axes"), np.float64)
+        S = store.patch_size
+        grid = grid_points(store._a("patches/uv_origin"), axes, S).reshape(-1, 3).astype(np.float32)
+        scene = raycast_scene(store._a("mesh/vertices"), store._a("mesh/faces"))
+        ans = scene.compute_closest_points(o3d.core.Tensor(grid))
+        prim = ans["primitive_ids"].numpy().astype(np.int64)
+        side = np.repeat(np.linalg.norm(axes[:, 0], axis=1), S * S)
+        far = np.linalg.norm(ans["points"].numpy().astype(np.float64) - grid, axis=1) > 0.5 * side
+        cache["_closest"] = (prim, far)
+    return cache["_closest"]

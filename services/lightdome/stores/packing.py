@@ -13,10 +13,13 @@ import numpy as np
 from lightdome.stores.btf import (
     APPEARANCE_ARRAYS,
     COMPACT_ARRAY,
+    DELTA_ARRAYS,
+    DELTA_ATTR,
     DERIVE_TOLERANCE,
     DERIVED,
     FIX_SUFFIX,
     GEOMETRY_ARRAYS,
+    LAYOUT_ARRAYS,
     OFFSET_SUFFIX,
     PACKED_CHUNK_BYTES,
     SCALE_SUFFIX,
@@ -27,7 +30,9 @@ from lightdome.stores.btf import (
     best_shuffle,
     closest_barycentric,
     compact_entries,
+    delta_encode,
     grid_points,
+    on_vertex_grid,
     packed_chunks,
     packed_codec,
     quantise,
@@ -73,6 +78,10 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
 
     for n in names:
         new[n] = stored(n, data[n])
+    grid = on_vertex_grid(data["mesh/vertices"]) if "mesh/vertices" in data else None
+    if grid is not None:  # the pipeline's vertices (align): exact as uint16 steps from the grid's origin
+        q, step, origin = grid
+        new["mesh/vertices"] = (q, np.full((1, 3), step, np.float32), origin[None].astype(np.float32))
     if "pca/basis" in new and "pca/coeffs" in new and "pca/rank" in g:
         q, sc, _ = new["pca/basis"]
         as_read = q.astype(np.float32) * sc if sc is not None else q.astype(np.float32)
@@ -89,8 +98,20 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
         compact = n == COMPACT_ARRAY and q.ndim == 3 and "samples/valid" in g and "pca/rank" in g
         # (a compact array writes no chunks of its own: no shuffle to choose for it)
         codec = packed_codec(level) if compact else packed_codec(level, best_shuffle(q, level, chunks[0]))
+        delta = n in DELTA_ARRAYS and q.dtype.kind in "iu" and q.ndim == 2
+        filters = None
+        if delta:
+            # neighbouring vertices and triangles are close: their differences, one coordinate (corner)
+            # after the other (zarr's transpose codec), pack 2.7× (vertices) and 5× (triangles) smaller
+            # than the values (the paper-scale can: 123 → 45 kB and 37 → 7 kB)
+            from zarr.codecs import TransposeCodec
+
+            q, filters, codec = delta_encode(q), [TransposeCodec(order=(1, 0))], packed_codec(level)
         arr = g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=0 if compact else fill,
-                             compressors=codec, overwrite=True)
+                             compressors=codec, filters=filters, overwrite=True)
+        if delta:
+            arr.attrs[DELTA_ATTR] = ("stored as differences along axis 0 (the first row as it is): values = "
+                                     "cumulative sum along axis 0 in the array's dtype (wrapping)")
         vname = n + VALUES_SUFFIX
         if compact:
             # only the entries a renderer reads (valid samples, ranks below the patch's), patch by patch and
@@ -123,7 +144,8 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
         elif oname in g:
             del g[oname]
         record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {}),
-                     **({"offset": oname} if off is not None else {}), **({"values": vname} if compact else {})}
+                     **({"offset": oname} if off is not None else {}), **({"values": vname} if compact else {}),
+                     **({"delta": "axis 0"} if delta else {})}
 
     for n in names:  # derivable arrays later: written only where the derivation does not hold
         if not (derive and n in DERIVED):
@@ -206,6 +228,8 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
             return float(np.degrees(np.arccos(np.clip(np.sum(unit(new) * unit(old), -1), -1, 1))).max())
         if name == "patches/texel_face":  # the same point on the surface, texels the fix list corrects aside
             return float(face_distances(new, old)[~fix_of(new, old)].max(initial=0.0))
+        if name in LAYOUT_ARRAYS or name == "patches/texel_inside":  # per patch, or every texel
+            return float(np.abs(new - old).max(initial=0.0)) if new.shape == old.shape else float("inf")
         sel = ok
         if name == "patches/texel_bary":  # the same face: the same point on it
             sel = ok & (np.asarray(store._a("patches/texel_face")) == face0)
@@ -215,7 +239,10 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
             return float(np.degrees(np.arccos(np.clip(np.sum(new * old, -1), -1, 1))).max())
         return float(np.abs(new - old).max())
 
-    needs = {"patches/texel_face": ("patches/uv_origin", "patches/uv_axes", "mesh/vertices", "mesh/faces"),
+    needs = {**{n: ("mesh/vertices", "mesh/faces", "mesh/face_patch") for n in LAYOUT_ARRAYS},
+             "patches/texel_inside": ("patches/texel_face", "mesh/face_patch", "patches/uv_origin",
+                                      "patches/uv_axes"),
+             "patches/texel_face": ("patches/uv_origin", "patches/uv_axes", "mesh/vertices", "mesh/faces"),
              "samples/dirs": ("patches/frame", "patches/centre", "samples/lamp_position",
                               "samples/camera_position"),
              "patches/texel_bary": ("patches/uv_origin", "patches/uv_axes", "patches/texel_face"),
@@ -223,11 +250,13 @@ def _derive_arrays(store: BTFStore, data: dict, level: int, normal_smoothing_mm:
              "patches/texel_normal": ("patches/texel_face", "mesh/vertex_normals")}
     dropped, errors = (["mesh/vertex_normals"] if "mesh/vertex_normals" in g else []), {}
     store.__dict__.pop("_derived_cache", None)
-    for name in ("samples/dirs", "patches/texel_face", "patches/texel_bary", "patches/texel_position",
-                 "patches/texel_normal"):
+    # in the order they derive from each other (the layout from the mesh, the texels from the layout)
+    for name in (*LAYOUT_ARRAYS, "samples/dirs", "patches/texel_face", "patches/texel_bary",
+                 "patches/texel_position", "patches/texel_normal", "patches/texel_inside"):
         if name not in have:
             continue
-        if any(n not in g for n in needs[name]) or (ok is None and name != "samples/dirs"):
+        uses_faces = name not in LAYOUT_ARRAYS and name != "samples/dirs"
+        if any(n not in g for n in needs[name]) or (ok is None and uses_faces):
             write(name)
             store.__dict__.pop("_derived_cache", None)  # derived from what was just written
             continue

@@ -24,14 +24,23 @@ SCALE_SUFFIX, OFFSET_SUFFIX = "_scale", "_offset"
 FIX_SUFFIX = "_fix"
 # a compact array's values (pca/coeffs_values: the coefficients of valid samples below each patch's rank)
 VALUES_SUFFIX = "_values"
+# an integer array stored as differences along axis 0 carries this attribute (``BTFStore.pack``: the mesh's
+# vertices and triangles, whose neighbouring rows are close): values = cumulative sum along axis 0, wrapping
+# in the array's dtype
+DELTA_ATTR = "delta"
+DELTA_ARRAYS = ("mesh/vertices", "mesh/faces")
+# the aligned mesh's vertices lie on a grid of power-of-two steps with at most 2^16 points along the
+# longest side (1.95 µm on a 120 mm object): pack stores them as uint16 exactly, and every array derived
+# from them stays derivable (vertices rounded to 13 bits had moved texels' closest faces)
+VERTEX_GRID_BITS = 16
 
 # storage of the arrays a renderer reads (``BTFStore.pack``, docs/stores.md "Storage"): array → (dtype,
 # axes a quantisation scale is computed over (the scale is shared along them), None: a plain cast).
 # "q8": 8-bit with a scale per patch and eigen-texture (basis), per patch and rank (coefficients), per
-# patch and channel (kd, ks, mean); "q16": the same with 16 bits; "float16": a cast. Geometry is float16 in
-# every profile but "float32"; mesh vertices and sample directions stay float32: quantised vertices (13 bits,
-# 15 µm steps) moved the closest face of texels near ridges by 0.3 mm, so the texel faces and barycentrics
-# could no longer be derived and cost more than the vertices saved.
+# patch and channel (kd, ks, mean); "q16": the same with 16 bits; "float16": a cast. Texel geometry is float16
+# in every profile but "float32". Mesh vertices are not rounded by pack (13-bit vertices, 15 µm steps, moved
+# the closest face of texels near ridges by 0.3 mm, so texel faces and barycentrics could no longer be
+# derived): the pipeline puts them on the vertex grid, which pack stores exactly (VERTEX_GRID_BITS).
 _GEOMETRY16 = {n: ("float16", None) for n in ("patches/texel_bary", "patches/texel_position",
                                                "patches/texel_normal")}
 STORAGE_PROFILES: dict[str, dict[str, tuple]] = {
@@ -62,6 +71,54 @@ for _b in (5, 4, 3):
 # coefficients, for 4 kB)
 ZSTD_LEVEL = 8
 PACKED_CHUNK_BYTES = 4 << 20  # uncompressed bytes per chunk of a packed array, at most (packed_chunks)
+
+
+def vertex_grid(vertices: np.ndarray) -> tuple[float, np.ndarray]:
+    """(step, origin (3,)) of the vertex grid of ``vertices`` (V, 3) mm: step the smallest power of two
+    with at most 2^VERTEX_GRID_BITS - 1 steps across the longest side, origin the minimum per axis rounded
+    down to a multiple of step. Every point of the grid, origin + q × step with q < 2^16, is exact in
+    float32, and so is the reader's float32 ``q × step + origin``."""
+    v = np.asarray(vertices, np.float64).reshape(-1, 3)
+    if not len(v):
+        return 1.0, np.zeros(3)
+    extent = float(np.max(v.max(0) - v.min(0)))
+    step = 2.0 ** np.ceil(np.log2(max(extent, 1e-9) / (2 ** VERTEX_GRID_BITS - 2)))
+    return float(step), np.floor(v.min(0) / step) * step
+
+
+def snap_to_vertex_grid(vertices: np.ndarray) -> np.ndarray:
+    """``vertices`` (V, 3) moved to the nearest point of their :func:`vertex_grid` (at most half a step,
+    under 1 µm for objects up to 128 mm), float32."""
+    step, origin = vertex_grid(vertices)
+    q = np.rint((np.asarray(vertices, np.float64) - origin) / step)
+    return (q * step + origin).astype(np.float32)
+
+
+def on_vertex_grid(vertices: np.ndarray) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """(q uint16, step, origin) when ``vertices`` lie exactly on their :func:`vertex_grid`, else None."""
+    v = np.asarray(vertices)
+    step, origin = vertex_grid(v)
+    q = np.rint((v.astype(np.float64) - origin) / step)
+    if len(v) and (q.min() < 0 or q.max() >= 2 ** VERTEX_GRID_BITS):
+        return None
+    back = q.astype(np.float32) * np.float32(step) + origin.astype(np.float32)
+    if not np.array_equal(back, v.astype(np.float32)):
+        return None
+    return q.astype(np.uint16), step, origin
+
+
+def delta_encode(values: np.ndarray) -> np.ndarray:
+    """Differences along axis 0 (the first row as it is), wrapping in the dtype: :data:`DELTA_ATTR`."""
+    a = np.asarray(values)
+    out = a.copy()
+    out[1:] = a[1:] - a[:-1]
+    return out
+
+
+def delta_decode(stored: np.ndarray) -> np.ndarray:
+    """The values of an array stored by :func:`delta_encode`."""
+    a = np.asarray(stored)
+    return np.cumsum(a, axis=0, dtype=a.dtype) if len(a) else a
 
 
 def packed_codec(level: int = ZSTD_LEVEL, shuffle: str = "shuffle"):

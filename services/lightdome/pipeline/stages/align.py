@@ -16,6 +16,7 @@ from lightdome.pipeline.geometry import (
     rotation_angle,
     transform,
 )
+from lightdome.stores.storage import snap_to_vertex_grid
 
 from .common import (
     JobInputError,
@@ -144,7 +145,9 @@ def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
                "candidates": len(candidates)}
     T = np.round(T, 9)  # guard against last-bit differences between machines
     truth = scan_truth(ctx.scan, cap, ctx.capture)
-    verts = transform(T, sv)
+    # on the vertex grid: a packed store keeps them exactly as uint16 (stores.storage.vertex_grid), so that
+    # every array derived from them (texel faces, patch frames) derives the same on reading
+    verts = snap_to_vertex_grid(transform(T, sv))
     if truth is not None:
         true_v, true_f, source = true_surface(cap, truth["T"], sv, sf)
         figures.update(alignment_errors(T, truth["T"], sv, true_v, true_f))
@@ -160,7 +163,7 @@ def align(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     inside = raycast_scene(ref_v, sf).compute_occupancy(o3d.core.Tensor(P)).numpy().reshape(occ.shape) > 0
     figures["hull_iou"] = iou(occ, inside)
     figures["hull_iou_reference"] = "true mesh" if truth is not None else "aligned scan"
-    store.write_array("mesh/vertices", verts.astype(np.float32))
+    store.write_array("mesh/vertices", verts)
     store.write_array("mesh/faces", sf)
     store.write_array("align/transform", T)  # rounded above
     if reproj_iou < params.min_alignment_iou:
