@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from lightdome.stores.btf import DELTA_ATTR, DERIVED, LAYOUT_ARRAYS, BTFStore, DamagedStore
-from lightdome.stores.storage import delta_decode, delta_encode, on_vertex_grid, snap_to_vertex_grid, vertex_grid
+from lightdome.stores.storage import (
+    delta_decode,
+    delta_encode,
+    on_vertex_grid,
+    snap_to_vertex_grid,
+    vertex_grid,
+)
 
 
 def test_pack_a_pipeline_store(inline_store, tmp_path):
