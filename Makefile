@@ -24,10 +24,14 @@ system-deps:
 	  $$SUDO apt-get update -q && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -q $$missing; \
 	fi
 
-$(VENV)/.installed: pyproject.toml
+# deploy/constraints.txt pins every package to the versions installed when the latest figures in docs/ were
+# measured (unpinned, two machines gave the same commands' paper-72 can 32.7 and 31.9 dB object PSNR);
+# after an upgrade regenerate it with `$(PIP) freeze --exclude-editable > deploy/constraints.txt` and measure
+# again
+$(VENV)/.installed: pyproject.toml deploy/constraints.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
-	$(PIP) install -q -e '.[test]'
+	$(PIP) install -q -e '.[test]' -c deploy/constraints.txt
 	@touch $@
 
 venv: $(VENV)/.installed

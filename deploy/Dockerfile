@@ -19,7 +19,9 @@ COPY services ./services
 # the dashboard's source; services/lightdome/web/dashboard links to it and the wheel takes its files
 COPY web ./web
 COPY deploy/rig-hardware.yaml /etc/lightdome/rig.yaml
-RUN pip install --no-cache-dir .
+# the versions `make setup` installs and the docs' figures were measured with
+COPY deploy/constraints.txt ./deploy/constraints.txt
+RUN pip install --no-cache-dir -c deploy/constraints.txt .
 
 # Stores live in named volumes; nothing runs as root inside.
 RUN useradd --create-home --uid 1000 lightdome \

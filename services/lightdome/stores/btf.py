@@ -40,6 +40,7 @@ from lightdome.stores.derived import (  # noqa: F401 (re-exported: packing, test
 )
 from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, tests, bench)
     APPEARANCE_ARRAYS,
+    DEFAULT_PROFILE,
     DELTA_ARRAYS,
     DELTA_ATTR,
     FIX_SUFFIX,
@@ -471,7 +472,7 @@ class BTFStore:
         return _bytes.byte_counts(self._listing(), self.object_pixels())
 
     # ---- packing: quantised, compressed storage of what a renderer reads (lightdome.stores.packing) -----
-    def pack(self, profile: str = "q43", level: int = ZSTD_LEVEL, *, derive: bool = True,
+    def pack(self, profile: str = DEFAULT_PROFILE, level: int = ZSTD_LEVEL, *, derive: bool = True,
              normal_smoothing_mm: float | None = None) -> dict:
         """Quantise and compress what a renderer reads, in place: :func:`lightdome.stores.packing.pack`."""
         from lightdome.stores import packing

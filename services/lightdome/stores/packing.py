@@ -13,6 +13,7 @@ import numpy as np
 from lightdome.stores.btf import (
     APPEARANCE_ARRAYS,
     COMPACT_ARRAY,
+    DEFAULT_PROFILE,
     DELTA_ARRAYS,
     DELTA_ATTR,
     DERIVE_TOLERANCE,
@@ -42,7 +43,7 @@ from lightdome.stores.btf import (
 FIX_MAX_FRACTION = 0.02  # texel faces listed as exceptions at most (beyond that the array is kept)
 
 
-def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, derive: bool = True,
+def pack(store: BTFStore, profile: str = DEFAULT_PROFILE, level: int = ZSTD_LEVEL, *, derive: bool = True,
          normal_smoothing_mm: float | None = None) -> dict:
     """Rewrite the arrays a renderer reads (:data:`APPEARANCE_ARRAYS`, :data:`GEOMETRY_ARRAYS`) in place
     with the dtypes of ``STORAGE_PROFILES[profile]`` and Blosc/zstd ``level`` with byte shuffle; names
@@ -154,8 +155,8 @@ def pack(store: BTFStore, profile: str = "q43", level: int = ZSTD_LEVEL, *, deri
     if derive:
         storage["derived"], storage["derive_errors"] = _derive_arrays(store, data, level, normal_smoothing_mm,
                                                                            write)
-        for n in storage["derived"]:
-            record[n] = {"dtype": str(g[n].dtype), "derived": DERIVED[n]}
+        for n in storage["derived"]:  # (the recipe is the array's own attribute ``derived``: not twice)
+            record[n] = {"dtype": str(g[n].dtype), "derived": True}
     g.attrs["storage"] = storage
     return storage
 

@@ -60,6 +60,11 @@ for _b in (6, 5, 4, 3):
                                               ("pca/basis", (2, 3, 4)))}}
 # "q43": kd with 4 bits (q4), ks, mean and eigen-textures with 3 (q3)
 STORAGE_PROFILES["q43"] = {**STORAGE_PROFILES["q3"], "phong/kd": STORAGE_PROFILES["q4"]["phong/kd"]}
+# "q43c<b>": q43 with the coefficients given 2^(b-1)-1 levels each side of zero: at 1,080 frames the
+# coefficients are the store's largest array, and 4 bits cost 0.02 dB more than 8 (docs/stores.md)
+for _b in (6, 5, 4, 3):
+    STORAGE_PROFILES[f"q43c{_b}"] = {**STORAGE_PROFILES["q43"], "pca/coeffs": ("int8", (1,), _b)}
+DEFAULT_PROFILE = "q43c4"  # what the pipeline's finalise packs with
 # "a<b>": kd and ks with 2^b levels between each patch and channel's minimum and maximum (uint8 with an
 # ``_offset`` companion: value = a × a_scale + a_offset), eigen-textures and mean as q<b+1>, coefficients 8-bit
 for _b in (5, 4, 3):
