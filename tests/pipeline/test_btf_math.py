@@ -132,6 +132,23 @@ def test_fill_from_neighbours_projects_neighbour_textures():
     np.testing.assert_allclose(out2, out)
 
 
+def test_fill_from_neighbours_takes_each_patchs_coefficients_cut_to_its_rank():
+    """The fill stage passes (M, rank) per patch instead of the padded (P, M, K): the same result."""
+    rng = np.random.default_rng(6)
+    D, M, K = 12, 6, 4
+    ranks = [2, 3, 0]
+    bases = [np.linalg.qr(rng.normal(size=(D, K)))[0].T[:k] for k in ranks]
+    coeffs = rng.normal(size=(3, M, K))
+    valid = rng.random((3, M)) > 0.4
+    nb = [np.array([1, 2]), np.array([0, 2]), np.array([0, 1])]
+    padded, filled = btf.fill_from_neighbours(valid, nb, bases, coeffs)
+    ragged, filled2 = btf.fill_from_neighbours(valid, nb, bases, [coeffs[p, :, :k] for p, k in enumerate(ranks)])
+    assert filled.any() and np.array_equal(filled, filled2)
+    for p, k in enumerate(ranks):
+        assert ragged[p].shape == (M, k)
+        np.testing.assert_array_equal(ragged[p], padded[p, :, :k])
+
+
 def _low_rank(M, D, rank, noise, rng):
     U = rng.normal(size=(M, rank)) * np.geomspace(100, 5, rank)
     return U @ np.linalg.qr(rng.normal(size=(D, rank)))[0].T + rng.normal(0, noise, (M, D))

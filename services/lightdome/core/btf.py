@@ -574,12 +574,17 @@ def fill_from_neighbours(valid: np.ndarray, neighbours: list[np.ndarray], bases:
     """Coefficients for samples a patch never saw, from the residual textures of its neighbours.
 
     ``valid`` (P, M), ``neighbours[p]`` indices of patch p's neighbours, ``bases[p]`` (k_p, D) its
-    orthonormal eigen-textures (flattened), ``coeffs`` (P, M, K). For an invalid (p, m), the residual
-    textures of the neighbours that saw sample m are averaged and projected onto p's basis. Only valid
-    neighbour samples are used, so running it twice gives the same result. Returns (coeffs, filled).
+    orthonormal eigen-textures (flattened), ``coeffs`` (P, M, K), or per patch (M, k) with k ≥ k_p (a
+    list: the padding beyond each patch's rank, most of a (P, M, K) array, need not be in memory). For an
+    invalid (p, m), the residual textures of the neighbours that saw sample m are averaged and projected
+    onto p's basis. Only valid neighbour samples are used, so running it twice gives the same result.
+    Returns (coeffs of the same layout, float64; filled).
     """
     P, M = valid.shape
-    out = np.array(coeffs, dtype=np.float64, copy=True)
+    if isinstance(coeffs, np.ndarray):
+        out = np.array(coeffs, dtype=np.float64, copy=True)
+    else:
+        out = [np.array(c, dtype=np.float64, copy=True) for c in coeffs]
     filled = np.zeros((P, M), dtype=bool)
     for p in range(P):
         kp = bases[p].shape[0]
@@ -591,10 +596,10 @@ def fill_from_neighbours(valid: np.ndarray, neighbours: list[np.ndarray], bases:
             for q in neighbours[p]:
                 if not valid[q, m] or bases[q].shape[0] == 0:
                     continue
-                tex = out_q = coeffs[q, m, :bases[q].shape[0]] @ bases[q]
-                acc = tex if acc is None else acc + out_q
+                tex = coeffs[q][m, :bases[q].shape[0]] @ bases[q]
+                acc = tex if acc is None else acc + tex
                 n += 1
             if n:
-                out[p, m, :kp] = bases[p] @ (acc / n)
+                out[p][m, :kp] = bases[p] @ (acc / n)
                 filled[p, m] = True
     return out, filled

@@ -199,9 +199,8 @@ class BTFStore:
         """Mark ``block`` written (``blocks/done``), after its :meth:`write_block`."""
         self.group["blocks/done"][block] = True
 
-    def write_fill(self, coeffs: np.ndarray, filled: np.ndarray) -> None:
-        """The fill stage's coefficients (P, M, K) and which samples it filled (P, M)."""
-        self.group["pca/coeffs"][...] = coeffs
+    def write_fill(self, filled: np.ndarray) -> None:
+        """Which samples the fill stage filled (P, M) (their coefficients: :meth:`write_block`)."""
         self.group["samples/filled"][...] = filled
 
     def write_phong(self, **arrays: np.ndarray) -> None:

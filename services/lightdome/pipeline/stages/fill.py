@@ -21,15 +21,25 @@ def fill(spec: dict | StageContext, progress: Progress = _noop) -> dict:
     done = store.blocks_done()
     if not done.all():
         raise RuntimeError(f"blocks not finished: {np.flatnonzero(~done).tolist()}")
-    P = store.n_patches
+    P, B = store.n_patches, store.block_size
     valid = store.valid
-    pca = store.pca_arrays()
-    rank = pca["rank"]
-    coeffs = np.asarray(pca["coeffs"], np.float64)
-    basis = np.asarray(pca["basis"], np.float64).reshape(P, store.max_rank, -1)
-    bases = [basis[p, :rank[p]] for p in range(P)]
+    rank = np.asarray(store.rank, np.int64)
+    # each patch's coefficients and eigen-textures cut to its rank, read a block at a time: padded to
+    # max_rank they were most of the worker's memory (at 2,016 frames 1.0 GiB, 8 copies of 87 MB of
+    # mostly padding), and they grew with the frames
+    coeffs, bases = [], []
+    for a in range(0, P, B):
+        block = {n: store._a(f"pca/{n}", slice(a, min(a + B, P))) for n in ("coeffs", "basis")}
+        for i, k in enumerate(rank[a:a + B]):
+            coeffs.append(np.asarray(block["coeffs"][i, :, :k], np.float64))
+            bases.append(np.asarray(block["basis"][i, :k], np.float64).reshape(k, -1 if k else 0))
     new, filled = btfmath.fill_from_neighbours(valid, store.neighbours(), bases, coeffs)
-    store.write_fill(new.astype(np.float32), filled)
+    for a in range(0, P, B):  # the rows below each rank, a block at a time; the padding stays as written
+        block = np.array(store._a("pca/coeffs", slice(a, min(a + B, P))), np.float32)
+        for i, k in enumerate(rank[a:a + B]):
+            block[i, :, :k] = new[a + i]
+        store.write_block(a, min(a + B, P), {"pca/coeffs": block})
+    store.write_fill(filled)
     never = int((~valid & ~filled).sum())
     figures = {"filled_samples": int(filled.sum()), "unfilled_invalid_samples": never,
                "valid_fraction": float(valid.mean())}
