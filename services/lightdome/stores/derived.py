@@ -29,8 +29,8 @@ DERIVED = {
                     "samples/lamp_position[m] (θl, φl) and samples/camera_position[m] (θv, φv)",
     **{f"patches/{n}": f"lightdome.core.patches.patch_layout(mesh/vertices, mesh/faces, mesh/face_patch, "
                        f"patch_size)['{n}']: {what}" for n, what in (
-        ("frame", "rows t, b, n: n the unit area-weighted mean face normal of the patch's faces, t the "
-                  "reference tangent (+Y projected, else +X), b = n × t"),
+        ("frame", "rows t, b, n: n the unit area-weighted sum of the patch's face normals, t the azimuthal "
+                  "direction Y × n made orthogonal to n (+X within ~15° of the poles), b = n × t"),
         ("centre", "the area-weighted mean of the patch's face centroids"),
         ("uv_origin", "centre + (u_mid - side/2)·t + (v_mid - side/2)·b, the square grid's corner over the "
                       "extent of the patch's vertices in (t, b) about the centre, side its larger width"),
