@@ -96,7 +96,11 @@ PACKED_SCRIPT = textwrap.dedent('''
     # below each patch's rank, patch by patch, rank by rank, sample by sample; the others are 0
     c = g["pca/coeffs"]
     assert c.attrs.get("compact")
-    valid, rank = g["samples/valid"][...].astype(bool), g["pca/rank"][...].astype(int)
+    # samples/valid with the attribute "bits": samples/valid_bits holds np.packbits along the samples
+    assert g["samples/valid"].attrs.get("bits")
+    valid = np.unpackbits(g["samples/valid_bits"][...], axis=1, count=g["samples/valid"].shape[1]).astype(bool)
+    rank = g["pca/rank"][...].astype(int)
+    out["samples/valid"] = valid[p].tolist()
     counts = valid.sum(1) * rank
     start = int(counts[:p].sum())
     mine = g["pca/coeffs_values"][start:start + counts[p]].astype(float).reshape(rank[p], valid[p].sum())
@@ -131,7 +135,7 @@ def test_plain_zarr_reader_decodes_a_packed_store(packed_store, tmp_path):
     res = json.loads(out.stdout)
     for name, theirs in res.items():
         np.testing.assert_allclose(np.asarray(theirs), st._a(name)[p], rtol=1e-5, atol=1e-4)
-    assert {"mesh/vertices", "mesh/faces"} <= set(res)
+    assert {"mesh/vertices", "mesh/faces", "samples/valid"} <= set(res)
 
 
 def test_plain_zarr_reader_reconstructs_like_lightdome(inline_store, tmp_path):

@@ -251,3 +251,21 @@ def test_a_patch_layout_that_does_not_follow_from_the_mesh_is_kept(inline_store,
     st = BTFStore.open(url)
     assert st.group["patches/frame"].nchunks_initialized
     np.testing.assert_allclose(st._a("patches/frame"), frame, atol=1e-3)  # float16 geometry aside
+
+
+def test_which_samples_are_valid_is_stored_as_bits(inline_store, packed_store, tmp_path):
+    ref, st = BTFStore.open(inline_store), BTFStore.open(packed_store)
+    assert st.attrs["storage"]["arrays"]["samples/valid"]["bits"] == "samples/valid_bits"
+    assert not st.group["samples/valid"].nchunks_initialized  # the bools themselves keep no chunks
+    bits = st.group["samples/valid_bits"]
+    assert bits.dtype == np.uint8 and bits.shape == (ref.n_patches, -(-ref.n_samples // 8))
+    np.testing.assert_array_equal(st._a("samples/valid"), ref._a("samples/valid"))
+    assert st.byte_counts()["arrays"]["samples/valid_bits"] > 0  # counted with the renderer's bytes
+    # bits that do not fit the array's shape are reported, not misread
+    url = str(tmp_path / "v.zarr")
+    shutil.copytree(packed_store, url)
+    g = BTFStore.open(url, "r+").group
+    g.create_array("samples/valid_bits", shape=(ref.n_patches, -(-ref.n_samples // 8) + 1), dtype="uint8",
+                   fill_value=0, overwrite=True)
+    with pytest.raises(DamagedStore, match="samples/valid_bits"):
+        BTFStore.open(url)._a("samples/valid")

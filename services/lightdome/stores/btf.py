@@ -40,6 +40,9 @@ from lightdome.stores.derived import (  # noqa: F401 (re-exported: packing, test
 )
 from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, tests, bench)
     APPEARANCE_ARRAYS,
+    BITS_ARRAYS,
+    BITS_ATTR,
+    BITS_SUFFIX,
     DEFAULT_PROFILE,
     DELTA_ARRAYS,
     DELTA_ATTR,
@@ -230,6 +233,8 @@ class BTFStore:
             data = self._expanded(name)[sel]
         elif name in DELTA_ARRAYS and name in self.group and self.group[name].attrs.get(DELTA_ATTR):
             data = delta_decode(damage.read(self.group, name, where))[sel]  # differences along axis 0
+        elif name in BITS_ARRAYS and name in self.group and self.group[name].attrs.get(BITS_ATTR):
+            data = self._unpacked_bits(name)[sel]
         else:
             data = damage.read(self.group, name, where, sel)  # DamagedStore first, for any array
         if name in DERIVED and self.group[name].attrs.get("derived"):
@@ -243,6 +248,19 @@ class BTFStore:
             out = out + damage.read(self.group, name + OFFSET_SUFFIX, where, sel)
         return out.astype(np.float32)
 
+    def _unpacked_bits(self, name: str) -> np.ndarray:
+        """A boolean array stored as bits (:data:`BITS_ATTR`: ``<name>_bits``, np.packbits along axis 1)."""
+        cache = self.__dict__.setdefault("_derived_cache", {})
+        if name not in cache:
+            where = self.url or "BTF store"
+            shape = self.group[name].shape
+            packed = damage.read(self.group, name + BITS_SUFFIX, where)
+            if packed.shape != (shape[0], -(-shape[1] // 8)):
+                raise DamagedStore(f"{where}: {name}{BITS_SUFFIX} has shape {packed.shape}, {name} {shape} "
+                                   f"calls for {(shape[0], -(-shape[1] // 8))}")
+            cache[name] = np.unpackbits(packed, axis=1, count=shape[1]).astype(bool)
+        return cache[name]
+
     def _expanded(self, name: str) -> np.ndarray:
         """A compact array (``pca/coeffs`` of a packed store, attribute ``compact``) as stored integers in its
         full shape (P, M, K): ``<name>_values`` holds, patch by patch and rank by rank, the entries of the
@@ -251,7 +269,7 @@ class BTFStore:
         if name not in cache:
             where = self.url or "BTF store"
             values = damage.read(self.group, name + VALUES_SUFFIX, where)
-            keep = compact_entries(damage.read(self.group, "samples/valid", where),
+            keep = compact_entries(self._a("samples/valid"),
                                    damage.read(self.group, "pca/rank", where), self.group[name].shape[2])
             if int(keep.sum()) != values.size:
                 raise DamagedStore(f"{where}: {name}{VALUES_SUFFIX} holds {values.size} values, samples/valid "

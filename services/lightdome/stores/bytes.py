@@ -14,6 +14,7 @@ import zarr
 
 from lightdome.stores.storage import (
     APPEARANCE_ARRAYS,
+    BITS_SUFFIX,
     FIX_SUFFIX,
     GEOMETRY_ARRAYS,
     OFFSET_SUFFIX,
@@ -70,7 +71,7 @@ def byte_counts(sizes: dict[str, int], pixels: tuple[int, int, str]) -> dict:
     kind_of = {n: "appearance" for n in APPEARANCE_ARRAYS} | {n: "geometry" for n in GEOMETRY_ARRAYS}
     for n, k in list(kind_of.items()):
         kind_of[n + SCALE_SUFFIX] = kind_of[n + OFFSET_SUFFIX] = kind_of[n + FIX_SUFFIX] = k
-        kind_of[n + VALUES_SUFFIX] = k
+        kind_of[n + VALUES_SUFFIX] = kind_of[n + BITS_SUFFIX] = k
     groups = {n.rsplit("/", 1)[0] for n in kind_of}
     out = {"appearance": 0, "geometry": 0, "metadata": 0, "other": 0}
     arrays: dict[str, int] = {}

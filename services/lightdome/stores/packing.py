@@ -12,6 +12,9 @@ import numpy as np
 
 from lightdome.stores.btf import (
     APPEARANCE_ARRAYS,
+    BITS_ARRAYS,
+    BITS_ATTR,
+    BITS_SUFFIX,
     COMPACT_ARRAY,
     DEFAULT_PROFILE,
     DELTA_ARRAYS,
@@ -100,6 +103,7 @@ def pack(store: BTFStore, profile: str = DEFAULT_PROFILE, level: int = ZSTD_LEVE
         # (a compact array writes no chunks of its own: no shuffle to choose for it)
         codec = packed_codec(level) if compact else packed_codec(level, best_shuffle(q, level, chunks[0]))
         delta = n in DELTA_ARRAYS and q.dtype.kind in "iu" and q.ndim == 2
+        bits = n in BITS_ARRAYS and q.dtype == bool and q.ndim == 2
         filters = None
         if delta:
             # neighbouring vertices and triangles are close: their differences, one coordinate (corner)
@@ -113,12 +117,21 @@ def pack(store: BTFStore, profile: str = DEFAULT_PROFILE, level: int = ZSTD_LEVE
         if delta:
             arr.attrs[DELTA_ATTR] = ("stored as differences along axis 0 (the first row as it is): values = "
                                      "cumulative sum along axis 0 in the array's dtype (wrapping)")
-        vname = n + VALUES_SUFFIX
-        if compact:
+        vname, bname = n + VALUES_SUFFIX, n + BITS_SUFFIX
+        if bits:
+            # eight samples a byte: at 1,080 frames of 640×480 the bytes of the bools packed to 61 kB, their
+            # bits to 19 kB (the store 191:1 -> 203:1); the array keeps its shape and no chunks
+            packed = np.packbits(q, axis=1)
+            g.create_array(bname, shape=packed.shape, chunks=(min(chunks[0], packed.shape[0]), packed.shape[1]),
+                           dtype="uint8", fill_value=0, compressors=packed_codec(level), overwrite=True)[...] = packed
+            arr.attrs[BITS_ATTR] = (f"{bname}: np.packbits along axis 1, sample m in bit 7 - m % 8 of byte m // 8 "
+                                    "(the highest bit first)")
+            store.__dict__.pop("_derived_cache", None)
+        elif compact:
             # only the entries a renderer reads (valid samples, ranks below the patch's), patch by patch and
             # rank by rank: the zeros of the (P, M, K) layout cost 30 % of the coefficients' bytes at 1,080
             # frames; the full array keeps its shape and no chunks (BTFStore._expanded)
-            keep = compact_entries(np.asarray(g["samples/valid"][...]), np.asarray(g["pca/rank"][...]), q.shape[2])
+            keep = compact_entries(np.asarray(data["samples/valid"]), np.asarray(g["pca/rank"][...]), q.shape[2])
             values = np.ascontiguousarray(q.transpose(0, 2, 1))[keep]
             step = max(1, PACKED_CHUNK_BYTES // max(values.itemsize, 1))
             g.create_array(vname, shape=values.shape, chunks=(min(step, max(values.size, 1)),), dtype=q.dtype,
@@ -130,8 +143,9 @@ def pack(store: BTFStore, profile: str = DEFAULT_PROFILE, level: int = ZSTD_LEVE
             store.__dict__.pop("_derived_cache", None)
         else:
             arr[...] = q
-            if vname in g:
-                del g[vname]
+        for companion, used in ((vname, compact), (bname, bits)):  # an earlier packing's, no longer true
+            if not used and companion in g:
+                del g[companion]
         sname = n + SCALE_SUFFIX
         if sc is not None:
             g.create_array(sname, shape=sc.shape, chunks=(min(chunks[0], sc.shape[0]),) + sc.shape[1:],
@@ -146,7 +160,7 @@ def pack(store: BTFStore, profile: str = DEFAULT_PROFILE, level: int = ZSTD_LEVE
             del g[oname]
         record[n] = {"dtype": str(q.dtype), **({"scale": sname} if sc is not None else {}),
                      **({"offset": oname} if off is not None else {}), **({"values": vname} if compact else {}),
-                     **({"delta": "axis 0"} if delta else {})}
+                     **({"delta": "axis 0"} if delta else {}), **({"bits": bname} if bits else {})}
 
     for n in names:  # derivable arrays later: written only where the derivation does not hold
         if not (derive and n in DERIVED):

@@ -29,6 +29,10 @@ VALUES_SUFFIX = "_values"
 # in the array's dtype
 DELTA_ATTR = "delta"
 DELTA_ARRAYS = ("mesh/vertices", "mesh/faces")
+# a boolean (P, M) array stored as bits: the array keeps its shape and no chunks, with this attribute, and
+# ``<name>_bits`` (P, ceil(M/8)) uint8 holds np.packbits along axis 1 (sample m in bit 7 - m % 8 of byte m // 8)
+BITS_ATTR, BITS_SUFFIX = "bits", "_bits"
+BITS_ARRAYS = ("samples/valid",)
 # the aligned mesh's vertices lie on a grid of power-of-two steps with at most 2^16 points along the
 # longest side (1.95 µm on a 120 mm object): pack stores them as uint16 exactly, and every array derived
 # from them stays derivable (vertices rounded to 13 bits had moved texels' closest faces)
