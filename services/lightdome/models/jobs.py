@@ -71,8 +71,8 @@ class PipelineParams(BaseModel):
     pack: bool = Field(
         True, description="store what a renderer reads quantised and compressed (3–4 bit levels with per-patch "
                           "scales, zstd; the mesh exact, geometry that can be derived from it not stored): about "
-                          "20:1 against the object's captured pixels at paper scale and 100:1 at 1,080 frames, "
-                          "within 0.25 dB (docs/stores.md); false: float32 arrays as fitted")
+                          "20:1 against the object's captured pixels at paper scale and 200:1 at 1,080 frames of "
+                          "640×480, within 0.25 dB (docs/stores.md); false: float32 arrays as fitted")
     max_rank: int = Field(24, ge=1, le=256, description="K: eigen-textures kept at most per patch")
     lobes: list[Literal[FAMILY_NAMES]] = Field(  # the lobe families of lightdome.core.reflectance
         default_factory=lambda: list(FAMILY_NAMES), min_length=1, max_length=len(FAMILY_NAMES),
