@@ -299,7 +299,10 @@ export function mount(main, ctx, [linked] = []) {
       // Pick up a session started elsewhere (another browser, the CLI) when nothing is shown.
       if (!current) {
         const running = list.find((s) => ACTIVE.has(s.state));
-        if (running) watch(sessionName(running));
+        if (running) {
+          watch(sessionName(running));
+          refreshRig(); // the time scale is fixed while it runs: say so now, not at the next poll
+        }
       }
     } catch { /* the service banner says it is down */ }
   }
@@ -315,7 +318,9 @@ export function mount(main, ctx, [linked] = []) {
   // Events say *that* something changed; the status call says what, so a missed event loses nothing.
   let lastState = null;
   live = stream(api("rig", RIG.events), {
-    progress: update, state: () => { update(); refreshSessions(); refreshRig(); }, fault: update,
+    // a session started elsewhere (the CLI, another browser) announces itself with its first progress
+    progress: () => { if (current) update(); else refreshSessions(); },
+    state: () => { update(); refreshSessions(); refreshRig(); }, fault: update,
     estop: () => { update(); refreshRig(); },
   }, (st) => {
     streamState.textContent = st === "open" ? "· live" : st === "reconnecting" ? "· reconnecting…" : "";
