@@ -62,7 +62,6 @@ from lightdome.stores.storage import (  # noqa: F401 (re-exported: packing, test
     packed_codec,
     quantise,
     quantise_affine,
-    snap_to_vertex_grid,
 )
 
 BTF_VERSION = 1

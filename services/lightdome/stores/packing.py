@@ -100,10 +100,11 @@ def pack(store: BTFStore, profile: str = DEFAULT_PROFILE, level: int = ZSTD_LEVE
         # written through the arrays create_array returns: the group's consolidated metadata (a packed
         # store packed again) still describes the old ones
         compact = n == COMPACT_ARRAY and q.ndim == 3 and "samples/valid" in g and "pca/rank" in g
-        # (a compact array writes no chunks of its own: no shuffle to choose for it)
-        codec = packed_codec(level) if compact else packed_codec(level, best_shuffle(q, level, chunks[0]))
         delta = n in DELTA_ARRAYS and q.dtype.kind in "iu" and q.ndim == 2
         bits = n in BITS_ARRAYS and q.dtype == bool and q.ndim == 2
+        # a compact or bits array writes no chunks of its own, and differences take the byte shuffle: no
+        # shuffle to choose for them
+        codec = packed_codec(level, "shuffle" if compact or delta or bits else best_shuffle(q, level, chunks[0]))
         filters = None
         if delta:
             # neighbouring vertices and triangles are close: their differences, one coordinate (corner)
@@ -111,7 +112,7 @@ def pack(store: BTFStore, profile: str = DEFAULT_PROFILE, level: int = ZSTD_LEVE
             # than the values (the paper-scale can: 123 → 45 kB and 37 → 7 kB)
             from zarr.codecs import TransposeCodec
 
-            q, filters, codec = delta_encode(q), [TransposeCodec(order=(1, 0))], packed_codec(level)
+            q, filters = delta_encode(q), [TransposeCodec(order=(1, 0))]
         arr = g.create_array(n, shape=q.shape, chunks=chunks, dtype=q.dtype, fill_value=0 if compact else fill,
                              compressors=codec, filters=filters, overwrite=True)
         if delta:

@@ -95,19 +95,24 @@ def vertex_grid(vertices: np.ndarray) -> tuple[float, np.ndarray]:
     return float(step), np.floor(v.min(0) / step) * step
 
 
+def _grid_steps(vertices: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """(q, step, origin): the nearest point of the :func:`vertex_grid` to each vertex, in whole steps
+    (float64) from the origin."""
+    step, origin = vertex_grid(vertices)
+    return np.rint((np.asarray(vertices, np.float64) - origin) / step), step, origin
+
+
 def snap_to_vertex_grid(vertices: np.ndarray) -> np.ndarray:
     """``vertices`` (V, 3) moved to the nearest point of their :func:`vertex_grid` (at most half a step,
     under 1 µm for objects up to 128 mm), float32."""
-    step, origin = vertex_grid(vertices)
-    q = np.rint((np.asarray(vertices, np.float64) - origin) / step)
+    q, step, origin = _grid_steps(vertices)
     return (q * step + origin).astype(np.float32)
 
 
 def on_vertex_grid(vertices: np.ndarray) -> tuple[np.ndarray, float, np.ndarray] | None:
     """(q uint16, step, origin) when ``vertices`` lie exactly on their :func:`vertex_grid`, else None."""
     v = np.asarray(vertices)
-    step, origin = vertex_grid(v)
-    q = np.rint((v.astype(np.float64) - origin) / step)
+    q, step, origin = _grid_steps(v)
     if len(v) and (q.min() < 0 or q.max() >= 2 ** VERTEX_GRID_BITS):
         return None
     back = q.astype(np.float32) * np.float32(step) + origin.astype(np.float32)
